@@ -1,0 +1,216 @@
+"""The OpenGL 2.1 lighting equation (section 2.14.1), evaluated per point in eye space.
+
+    c = e_cm + a_cm*a_cs + sum_i att_i spot_i ( a_cm*a_cli + max(n.VP_i, 0) d_cm*d_cli
+                                               + f_i max(n.h_i, 0)^s_rm s_cm*s_cli )
+
+Terms whose inputs are concretely absent (zero colours, cutoff 180, a directional light,
+attenuation (1, 0, 0), exponent 0) are not traced at all: a scene pays only for what it
+uses.  Traced inputs always take the general path.
+
+Every value and derivative is finite over GL's whole parameter range, ends included:
+divisions, square roots, logs and powers are guarded with the double-`where` pattern, so
+guarded branches never produce NaN and no epsilon shifts any value.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._records import Light, LightModel, Material, is_concrete
+
+__all__ = ["shade"]
+
+
+def _is_zero(x) -> bool:
+    """Concretely all zero: the term it scales can be left out of the traced function."""
+    return is_concrete(x) and not np.any(np.asarray(x))
+
+
+def _equals(x, value) -> bool:
+    return is_concrete(x) and bool(np.all(np.asarray(x) == value))
+
+
+def _choose(cond, if_true: Callable, if_false: Callable):
+    """`where(cond, ...)` that traces only one branch when `cond` is known now."""
+    if is_concrete(cond):
+        return if_true() if bool(cond) else if_false()
+    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), if_true(), if_false())
+
+
+def _normalize(v):
+    """(v / |v|, |v|) along the last axis; the zero vector maps to (0, 0).
+
+    The vector is first divided by its largest component, so that no intermediate (|v|^2
+    or the |v|^-3 in its derivative) under- or overflows: derivatives stay of their true
+    size, ~1/|v|.  Vectors whose largest component is below the smallest normal float have no
+    usable direction and count as zero.
+    """
+    # |v| and v/|v| are exact for any positive scale m, so m carries no derivative.
+    m = jax.lax.stop_gradient(jnp.max(jnp.abs(v), axis=-1, keepdims=True))
+    nonzero = m > jnp.finfo(v.dtype).tiny
+    u = v / jnp.where(nonzero, m, 1)
+    length = jnp.sqrt(jnp.where(nonzero, jnp.sum(u * u, axis=-1, keepdims=True), 1))
+    return jnp.where(nonzero, u / length, 0), jnp.where(nonzero, m * length, 0)
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1, keepdims=True)
+
+
+@jax.custom_jvp
+def _pow(x, s):
+    """x^s for x >= 0 and s >= 0, with 0^0 = 1 (the spec's natural reading)."""
+    positive = x > 0
+    safe = jnp.where(positive, x, 1)
+    at_zero = jnp.where(s == 0, 1, 0).astype(x.dtype)
+    return jnp.where(positive, jnp.exp(s * jnp.log(safe)), at_zero)
+
+
+@_pow.defjvp
+def _pow_jvp(primals, tangents):
+    # d/dx = s x^(s-1) is unbounded as x -> 0 for s < 1; it is clipped to the largest
+    # finite number instead of overflowing.  At x = 0 the one-sided limits disagree and
+    # the derivative is taken as 0.
+    x, s = primals
+    dx, ds = tangents
+    y = _pow(x, s)
+    positive = x > 0
+    log_x = jnp.log(jnp.where(positive, x, 1))
+    big = jnp.finfo(x.dtype).max
+    dy_dx = jnp.where(positive, jnp.minimum(s * jnp.minimum(jnp.exp((s - 1) * log_x), big), big), 0)
+    dy_ds = jnp.where(positive, y * log_x, 0)
+    return y, dy_dx * dx + dy_ds * ds
+
+
+def _attenuation(k, d):
+    """1 / (k0 + k1 d + k2 d^2), leaving out coefficients that are concretely zero.
+
+    With k0 = 0 and the light exactly on the point the factor is unbounded; the light
+    then contributes nothing there (its direction is undefined too).
+    """
+    terms = [k[0], k[1] * d, k[2] * d * d]
+    den = sum(t for t, kk in zip(terms, (k[0], k[1], k[2])) if not _is_zero(kk))
+    positive = den > 0
+    return jnp.where(positive, 1 / jnp.where(positive, den, 1), 0)
+
+
+def _spot(cos_angle: Callable, light: Light, dtype):
+    """(-VP . s)^r inside the cone, 0 outside, 1 for cutoff 180; `cos_angle()` is -VP . s.
+
+    The boundary counts as inside (the spec's >=; Mesa uses >, which differs only on
+    the measure-zero boundary itself, e.g. the exact axis of a cone with cutoff 0).
+    """
+    cutoff = light.spot_cutoff
+
+    def cone():
+        cos_angle_ = cos_angle()
+        cos_cutoff = jnp.cos(jnp.deg2rad(jnp.asarray(cutoff, dtype)))
+        inside = cos_angle_ >= cos_cutoff
+        if _is_zero(light.spot_exponent):
+            return inside.astype(dtype)
+        exponent = jnp.asarray(light.spot_exponent, dtype)
+        return jnp.where(inside, _pow(jnp.maximum(cos_angle_, 0), exponent), 0)
+
+    return _choose(cutoff == 180, lambda: jnp.ones((1, 1), dtype), cone)
+
+
+def _light(P, n, E, material: Material, light: Light, model: LightModel, orthographic, dtype):
+    """att_i spot_i ( ambient + diffuse + specular ) for one light, shape (N, 3)."""
+
+    def c(x):
+        return jnp.asarray(x, dtype)
+
+    def rgb(x):  # a colour as a (1, 3) row, broadcast explicitly against (N, 3)
+        return c(x)[None, :]
+
+    position = c(light.position)
+    xyz, w = position[:3], position[3]
+
+    def positional():
+        safe_w = jnp.where(w == 0, 1, w)
+        return _normalize((xyz / safe_w)[None, :] - P)
+
+    def directional():
+        # The same VP everywhere, broadcast so that both branches of a traced `w == 0`
+        # agree in shape; d is unused (att = 1).
+        return jnp.broadcast_to(_normalize(xyz)[0][None, :], P.shape), jnp.zeros_like(P[:, :1])
+
+    is_directional = light.position[3] == 0
+    VP, d = _choose(is_directional, directional, positional)
+
+    scale = jnp.ones((1, 1), dtype)
+    seed_rule = model.orthographic_unattenuated and orthographic
+    if not (seed_rule or _equals(light.attenuation, (1.0, 0.0, 0.0))):
+        scale = _choose(
+            is_directional, lambda: scale, lambda: _attenuation(c(light.attenuation), d)
+        )
+    # The spotlight applies to directional lights too (the spec's VP is their direction;
+    # Mesa, the reference, does the same).
+    spot_axis = lambda: _normalize(c(light.spot_direction))[0][None, :]  # noqa: E731
+    scale = scale * _spot(lambda: -_dot(VP, spot_axis()), light, dtype)
+
+    out = jnp.zeros_like(P)
+    if not (_is_zero(material.ambient) or _is_zero(light.ambient)):
+        out = out + rgb(material.ambient) * rgb(light.ambient)
+    n_dot_vp = _dot(n, VP)
+    if not (_is_zero(material.diffuse) or _is_zero(light.diffuse)):
+        out = out + jnp.maximum(n_dot_vp, 0) * (rgb(material.diffuse) * rgb(light.diffuse))
+    if not (_is_zero(material.specular) or _is_zero(light.specular)):
+        h, _ = _normalize(VP + E)
+        n_dot_h = jnp.maximum(_dot(n, h), 0)
+        if _is_zero(material.shininess):
+            highlight = jnp.ones_like(n_dot_h)
+        else:
+            highlight = _pow(n_dot_h, c(material.shininess))
+        f = n_dot_vp > 0
+        out = out + jnp.where(f, highlight, 0) * (rgb(material.specular) * rgb(light.specular))
+    return scale * out
+
+
+def shade(
+    positions,
+    normals,
+    material: Material,
+    lights: Sequence[Light],
+    light_model: LightModel = LightModel(),
+    *,
+    orthographic: bool = False,
+):
+    """The colour GL's lighting equation gives each point, shape (N, 3).
+
+    `positions` and `normals` are (N, 3) eye-space points and their normals (used as
+    given: pass unit normals).  `lights` holds any number of `Light`s whose positions and
+    spot directions are already in eye space.  The dtype of `positions` is the working
+    precision.  `orthographic` says the view's projection is orthographic; it matters
+    only with `LightModel(orthographic_unattenuated=True)`.  Clamped to [0, 1] when
+    `light_model.clamp`.
+    """
+    P = jnp.asarray(positions)
+    if not jnp.issubdtype(P.dtype, jnp.floating):
+        P = P.astype(jnp.result_type(float))
+    dtype = P.dtype
+    n = jnp.asarray(normals).astype(dtype)
+    if P.ndim != 2 or P.shape[-1] != 3:
+        raise ValueError(f"`positions` must have shape (n, 3); got {P.shape}")
+    if n.shape != P.shape:
+        raise ValueError(f"`normals` must have the shape of `positions` {P.shape}; got {n.shape}")
+
+    colour = jnp.zeros_like(P)
+    if not _is_zero(material.emission):
+        colour = colour + jnp.asarray(material.emission, dtype)[None, :]
+    if not (_is_zero(material.ambient) or _is_zero(light_model.ambient)):
+        scene_ambient = jnp.asarray(material.ambient, dtype) * jnp.asarray(light_model.ambient, dtype)
+        colour = colour + scene_ambient[None, :]
+    if light_model.local_viewer:
+        E = _normalize(-P)[0]
+    else:
+        E = jnp.asarray([[0.0, 0.0, 1.0]], dtype)
+    for light in lights:
+        colour = colour + _light(P, n, E, material, light, light_model, orthographic, dtype)
+    if light_model.clamp:
+        colour = jnp.clip(colour, 0, 1)
+    return colour
