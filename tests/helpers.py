@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from invlight import Light, LightModel, Material
+
 
 def _unit(v):
     n = math.sqrt(float(np.dot(v, v)))
@@ -64,3 +66,32 @@ def central_difference(f, x, h=1e-6):
         e[idx] = h
         J[(...,) + idx] = (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h)
     return J
+
+
+def random_scene(rng, n_lights, local_viewer, clamp=True):
+    """A random material, `n_lights` lights of every kind and a light model."""
+
+    def colour():
+        return rng.uniform(0, 1, 3)
+
+    material = Material(emission=colour() * 0.2, ambient=colour(), diffuse=colour(),
+                        specular=colour(), shininess=rng.uniform(0, 128))
+    lights = []
+    for _ in range(n_lights):
+        w = float(rng.integers(2))  # directional or positional
+        spot = rng.integers(2) == 1
+        lights.append(Light(
+            position=np.append(rng.normal(size=3) * 2, w), ambient=colour() * 0.3,
+            diffuse=colour(), specular=colour(), spot_direction=rng.normal(size=3),
+            spot_exponent=rng.uniform(0, 128) if spot else 0.0,
+            spot_cutoff=rng.uniform(5, 90) if spot else 180.0,
+            attenuation=rng.uniform(0, 1, 3) + np.array([0.1, 0, 0])))
+    model = LightModel(ambient=colour() * 0.5, local_viewer=local_viewer, clamp=clamp)
+    return material, lights, model
+
+
+def random_points(rng, n, centre=(0.0, 0.0, -2.0), half_width=1.0):
+    """n points in a box and random unit normals."""
+    P = rng.uniform(-half_width, half_width, (n, 3)) + np.asarray(centre)
+    normals = rng.normal(size=(n, 3))
+    return P, normals / np.linalg.norm(normals, axis=1, keepdims=True)

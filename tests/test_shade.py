@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference, reference_shade
+from helpers import central_difference, random_points, random_scene, reference_shade
 from hypothesis import given, settings
 
 import invlight
@@ -154,32 +154,6 @@ def test_clamp_and_hdr():
 
 
 # --- an independent transcription, over random scenes -----------------------------------
-
-
-def random_scene(rng, n_lights, local_viewer, clamp=True):
-    def colour():
-        return rng.uniform(0, 1, 3)
-
-    material = Material(emission=colour() * 0.2, ambient=colour(), diffuse=colour(),
-                        specular=colour(), shininess=rng.uniform(0, 128))
-    lights = []
-    for _ in range(n_lights):
-        w = float(rng.integers(2))  # directional or positional
-        spot = rng.integers(2) == 1
-        lights.append(Light(
-            position=np.append(rng.normal(size=3) * 2, w), ambient=colour() * 0.3,
-            diffuse=colour(), specular=colour(), spot_direction=rng.normal(size=3),
-            spot_exponent=rng.uniform(0, 128) if spot else 0.0,
-            spot_cutoff=rng.uniform(5, 90) if spot else 180.0,
-            attenuation=rng.uniform(0, 1, 3) + np.array([0.1, 0, 0])))
-    model = LightModel(ambient=colour() * 0.5, local_viewer=local_viewer, clamp=clamp)
-    return material, lights, model
-
-
-def random_points(rng, n):
-    P = rng.uniform(-1, 1, (n, 3)) + np.array([0, 0, -2.0])
-    normals = rng.normal(size=(n, 3))
-    return P, normals / np.linalg.norm(normals, axis=1, keepdims=True)
 
 
 @settings(max_examples=60, deadline=None)
