@@ -2,10 +2,24 @@
 
 import importlib.metadata
 
+from ._camera import look_at as look_at
+from ._camera import orbit as orbit
+from ._camera import orthographic as orthographic
+from ._camera import perspective as perspective
 from ._errors import InvlightError as InvlightError
+from ._image import read_image as read_image
+from ._image import write_image as write_image
 from ._records import Light as Light
 from ._records import LightModel as LightModel
 from ._records import Material as Material
+from ._render import gbuffers as gbuffers
+from ._render import render as render
+from ._scene import Scene as Scene
+from ._scene import View as View
+from ._scene import load_images as load_images
+from ._scene import load_scene as load_scene
+from ._scene import save_scene as save_scene
+from ._scene import scene_to_dict as scene_to_dict
 from ._shade import shade as shade
 
 __version__ = importlib.metadata.version("invlight")

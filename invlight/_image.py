@@ -166,7 +166,7 @@ def write_image(path, image, *, encoding: str = "linear", bits: int | None = Non
         if bits not in (None, 32):
             raise InvlightError(f"{path}: EXR images are written as 32-bit float, not {bits}-bit")
         pixels = linear_to_srgb(image) if encoding == "srgb" else image
-        _write_atomically(path, lambda tmp: _write_exr(tmp, pixels))
+        write_atomically(path, lambda tmp: _write_exr(tmp, pixels))
         return
     bits = bits or (8 if ext == ".png" else 16)
     if bits not in (8, 16):
@@ -177,9 +177,9 @@ def write_image(path, image, *, encoding: str = "linear", bits: int | None = Non
     dtype = np.uint8 if bits == 8 else np.uint16
     pixels = np.rint(clipped * np.float32(np.iinfo(dtype).max)).astype(dtype)
     if ext == ".png":
-        _write_atomically(path, lambda tmp: tmp.write_bytes(_encode_png(pixels)))
+        write_atomically(path, lambda tmp: tmp.write_bytes(_encode_png(pixels)))
     else:
-        _write_atomically(path, lambda tmp: tifffile.imwrite(tmp, pixels, photometric="rgb"))
+        write_atomically(path, lambda tmp: tifffile.imwrite(tmp, pixels, photometric="rgb"))
 
 
 def _write_exr(path: Path, pixels: np.ndarray) -> None:
@@ -188,7 +188,7 @@ def _write_exr(path: Path, pixels: np.ndarray) -> None:
     OpenEXR.File(header, {"RGB": np.ascontiguousarray(pixels)}).write(str(path))
 
 
-def _write_atomically(path: Path, write) -> None:
+def write_atomically(path: Path, write) -> None:
     # Readers (and a fit running beside `invlight synth`) must never see half a file, so the
     # file is written under a temporary name in the same folder and renamed over the target.
     # The temporary name keeps the real extension last, for writers that go by it.

@@ -117,7 +117,11 @@ def prepare(scene, mode: str | None = None, dtype=jnp.float32, gbufs=None) -> li
 
 
 def shade_view(
-    material: Material, lights: Sequence[Light], light_model: LightModel, data: ViewData
+    material: Material,
+    lights: Sequence[Light],
+    light_model: LightModel,
+    data: ViewData,
+    spot_smoothing=None,
 ):
     """Colours of one view's covered pixels, (K, 3); `lights` are in world space."""
     eye_lights = [light_to_eye(light, data.view) for light in lights]
@@ -128,6 +132,7 @@ def shade_view(
         eye_lights,
         light_model,
         orthographic=data.orthographic,
+        spot_smoothing=spot_smoothing,
     )
     if data.corners is None:
         return colours

@@ -98,27 +98,36 @@ def _attenuation(k, d):
     return jnp.where(positive, 1 / jnp.where(positive, den, 1), 0)
 
 
-def _spot(cos_angle: Callable, light: Light, dtype):
+def _spot(cos_angle: Callable, light: Light, dtype, smoothing=None):
     """(-VP . s)^r inside the cone, 0 outside, 1 for cutoff 180; `cos_angle()` is -VP . s.
 
     The boundary counts as inside (the spec's >=; Mesa uses >, which differs only on
     the measure-zero boundary itself, e.g. the exact axis of a cone with cutoff 0).
+    `smoothing` (degrees, for fitters) replaces the step at the cone's edge by a sigmoid
+    about that wide in angle; 0 or None is GL's exact step.
     """
     cutoff = light.spot_cutoff
 
     def cone():
-        cos_angle_ = cos_angle()
-        cos_cutoff = jnp.cos(jnp.deg2rad(jnp.asarray(cutoff, dtype)))
-        inside = cos_angle_ >= cos_cutoff
+        cos_a = cos_angle()
+        c = jnp.deg2rad(jnp.asarray(cutoff, dtype))
+        cos_cutoff = jnp.cos(c)
+        edge = (cos_a >= cos_cutoff).astype(dtype)
+        if smoothing is not None:
+            # An angle step of sigma moves cos by about sin(c) sigma + cos(c) sigma^2 / 2.
+            sigma = jnp.deg2rad(jnp.asarray(smoothing, dtype))
+            width = jnp.sin(c) * sigma + jnp.cos(c) * sigma * sigma / 2
+            soft = jax.nn.sigmoid((cos_a - cos_cutoff) / jnp.where(width > 0, width, 1))
+            edge = jnp.where(width > 0, soft, edge)
         if _is_zero(light.spot_exponent):
-            return inside.astype(dtype)
+            return edge
         exponent = jnp.asarray(light.spot_exponent, dtype)
-        return jnp.where(inside, _pow(jnp.maximum(cos_angle_, 0), exponent), 0)
+        return edge * _pow(jnp.maximum(cos_a, 0), exponent)
 
     return _choose(cutoff == 180, lambda: jnp.ones((1, 1), dtype), cone)
 
 
-def _light(P, n, E, material: Material, light: Light, model: LightModel, orthographic, dtype):
+def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smoothing):
     """att_i spot_i ( ambient + diffuse + specular ) for one light, shape (N, 3)."""
 
     def c(x):
@@ -151,7 +160,7 @@ def _light(P, n, E, material: Material, light: Light, model: LightModel, orthogr
     # The spotlight applies to directional lights too (the spec's VP is their direction;
     # Mesa, the reference, does the same).
     spot_axis = lambda: _normalize(c(light.spot_direction))[0][None, :]  # noqa: E731
-    scale = scale * _spot(lambda: -_dot(VP, spot_axis()), light, dtype)
+    scale = scale * _spot(lambda: -_dot(VP, spot_axis()), light, dtype, smoothing)
 
     out = jnp.zeros_like(P)
     if not (_is_zero(material.ambient) or _is_zero(light.ambient)):
@@ -179,6 +188,7 @@ def shade(
     light_model: LightModel = LightModel(),
     *,
     orthographic: bool = False,
+    spot_smoothing=None,
 ):
     """The colour GL's lighting equation gives each point, shape (N, 3).
 
@@ -187,7 +197,8 @@ def shade(
     spot directions are already in eye space.  The dtype of `positions` is the working
     precision.  `orthographic` says the view's projection is orthographic; it matters
     only with `LightModel(orthographic_unattenuated=True)`.  Clamped to [0, 1] when
-    `light_model.clamp`.
+    `light_model.clamp`.  `spot_smoothing` (degrees) softens spot cone edges for fitting
+    (see `_spot`); the default is GL's exact cone.
     """
     P = jnp.asarray(positions)
     if not jnp.issubdtype(P.dtype, jnp.floating):
@@ -203,14 +214,18 @@ def shade(
     if not _is_zero(material.emission):
         colour = colour + jnp.asarray(material.emission, dtype)[None, :]
     if not (_is_zero(material.ambient) or _is_zero(light_model.ambient)):
-        scene_ambient = jnp.asarray(material.ambient, dtype) * jnp.asarray(light_model.ambient, dtype)
+        scene_ambient = jnp.asarray(material.ambient, dtype) * jnp.asarray(
+            light_model.ambient, dtype
+        )
         colour = colour + scene_ambient[None, :]
     if light_model.local_viewer:
         E = _normalize(-P)[0]
     else:
         E = jnp.asarray([[0.0, 0.0, 1.0]], dtype)
     for light in lights:
-        colour = colour + _light(P, n, E, material, light, light_model, orthographic, dtype)
+        colour = colour + _light(
+            P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing
+        )
     if light_model.clamp:
         colour = jnp.clip(colour, 0, 1)
     return colour
