@@ -1,0 +1,7 @@
+"""fitters: recover material and light parameters from images by nonlinear least squares."""
+
+from ._fit import QUALITIES as QUALITIES
+from ._fit import SOLVERS as SOLVERS
+from ._fit import FitResult as FitResult
+from ._fit import fit as fit
+from ._fit import write_json as write_json

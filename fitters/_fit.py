@@ -1,0 +1,514 @@
+"""`fit`: recover the free parameters of a scene from its images.
+
+The fit works in z, where each free scalar's unconstrained value is u = u0 + d z and d is
+chosen so that every column of the starting Jacobian has unit norm: the solver sees
+parameters of one size (optimistix's Levenberg-Marquardt damps with the identity).
+
+It runs as a Python loop of jitted optimistix steps, so it can show progress and stop
+cleanly on Ctrl-C with the best point so far.  A free spot cutoff, whose derivative is
+zero almost everywhere, is fitted by annealing: the cone's edge is a sigmoid whose width
+shrinks over stages to GL's exact step (`SPOT_SCHEDULE`, degrees).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+
+from invlight import InvlightError
+from invlight._image import write_atomically
+from invlight._render import gbuffers
+from invlight._scene import Scene, load_images, load_scene, scene_to_dict
+
+from ._analysis import Degeneracy, covariance, find_gauges
+from ._params import (
+    Parameter,
+    all_groups,
+    expand,
+    group_value,
+    records,
+    to_unconstrained,
+    to_value,
+)
+from ._problem import LOSSES, make_problem, residuals
+
+__all__ = ["FitResult", "fit", "SOLVERS", "QUALITIES"]
+
+SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
+SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
+# Tolerances by working precision, and the user-facing speed/accuracy presets.
+QUALITIES = {
+    "fast": dict(dtype="float32", rtol=1e-4, atol=1e-7, subsample=0.25),
+    "balanced": dict(dtype="float32", rtol=1e-6, atol=1e-9, subsample=1.0),
+    "accurate": dict(dtype="float64", rtol=1e-10, atol=1e-14, subsample=1.0),
+}
+
+
+@dataclasses.dataclass
+class FitResult:
+    scene: Scene  # the fitted scene
+    parameters: list[dict]  # one per free scalar: name, value, start, stderr, identifiable
+    stats: dict
+    warnings: list[str]
+    correlation: np.ndarray | None = None
+    result: object = None  # the optimistix RESULTS code of the last solve
+
+    @property
+    def converged(self) -> bool:
+        return self.stats["status"] == "converged"
+
+    def value(self, name: str) -> float:
+        return next(p["value"] for p in self.parameters if p["name"] == name)
+
+    def to_json(self) -> dict:
+        d = scene_to_dict(self.scene)
+        out = {"format": "invlight.fit/1"}
+        out.update({k: d[k] for k in ("material", "lights", "light_model")})
+        out["parameters"] = self.parameters
+        out["correlation"] = (
+            None if self.correlation is None else np.round(self.correlation, 6).tolist()
+        )
+        out["stats"] = self.stats
+        out["warnings"] = self.warnings
+        return _finite_json(out)
+
+
+def _finite_json(x):
+    """Non-finite floats become null: FIT.json never holds NaN or Infinity."""
+    if isinstance(x, dict):
+        return {k: _finite_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite_json(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def _make_solver(name: str, rtol: float, atol: float, learning_rate: float):
+    if name == "lm":
+        return optx.LevenbergMarquardt(rtol, atol)
+    if name == "dogleg":
+        return optx.Dogleg(rtol, atol)
+    if name == "gn":
+        return optx.GaussNewton(rtol, atol)
+    if name == "bfgs":
+        return optx.BFGS(rtol, atol)
+    if name == "adam":
+        return optx.OptaxMinimiser(optax.adam(learning_rate), rtol, atol)
+    raise InvlightError(f"solver: unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
+
+
+class _Objective(eqx.Module):
+    """z -> residuals (or half their squared norm, for minimisers)."""
+
+    scene: Scene = eqx.field(static=True)
+    params: tuple[Parameter, ...] = eqx.field(static=True)
+    loss: str = eqx.field(static=True)
+    loss_scale: float = eqx.field(static=True)
+    spot: bool = eqx.field(static=True)  # whether to pass the annealed spot smoothing
+    scalar: bool = eqx.field(static=True)
+
+    def values(self, z, u0, d):
+        u = u0 + d * z
+        return jnp.stack([to_value(u[k], p) for k, p in enumerate(self.params)])
+
+    def residuals(self, z, args):
+        problem, u0, d, smoothing = args
+        m, ls, lm = records(self.scene, list(self.params), self.values(z, u0, d))
+        return residuals(
+            m,
+            ls,
+            lm,
+            problem,
+            spot_smoothing=smoothing if self.spot else None,
+            loss=self.loss,
+            loss_scale=self.loss_scale,
+        )
+
+    def __call__(self, z, args):
+        r = self.residuals(z, args)
+        return (0.5 * jnp.sum(r * r) if self.scalar else r), None
+
+
+def _cast_floats(tree, dtype):
+    def cast(x):
+        if eqx.is_inexact_array(x) and x.dtype != dtype:
+            return x.astype(dtype)
+        return x
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def _cost(state):
+    info = getattr(state, "f_info", None)
+    if info is not None and hasattr(info, "residual"):
+        return 0.5 * jnp.sum(info.residual**2)
+    if info is not None and hasattr(info, "f"):
+        return info.f
+    return state.f
+
+
+class _Progress:
+    def __init__(self, enabled: bool, verbose: bool = False):
+        self.enabled = enabled
+        self.verbose = verbose
+
+    def __call__(self, stage: str, step: int, cost: float, size: float):
+        if self.enabled:
+            sys.stderr.write(f"\r  {stage}step {step:4d}  cost {cost:.6e}  |dz| {size:.2e}   ")
+            if self.verbose:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost):
+    """Run `solver` from z0 as a loop of jitted steps.  Returns (z, steps, status, result)."""
+    options, tags = {}, frozenset()
+    f_struct = jax.eval_shape(lambda: objective(z0, args)[0])
+    # optimistix makes some scalars of its state (the trust region's step size) in the
+    # default float type; with x64 on they would turn a float32 solve into a mixed one.
+    state = _cast_floats(solver.init(objective, z0, args, options, f_struct, None, tags), z0.dtype)
+
+    @eqx.filter_jit
+    def step(z, state, args):
+        z, state, _ = solver.step(objective, z, args, options, state, tags)
+        state = _cast_floats(state, z.dtype)
+        done, result = solver.terminate(objective, z, args, options, state, tags)
+        return z, state, done, result, _cost(state)
+
+    z, steps, status, result = z0, 0, "max_steps", optx.RESULTS.successful
+    while steps < max_steps:
+        z_new, state, done, result, cost = step(z, state, args)
+        steps += 1
+        size = float(jnp.max(jnp.abs(z_new - z)))
+        z = z_new
+        on_cost(z, float(cost))
+        progress(stage, steps, float(cost), size)
+        if bool(done):
+            status = "converged" if result == optx.RESULTS.successful else "failed"
+            break
+    return z, steps, status, result
+
+
+def fit(
+    scene,
+    images=None,
+    *,
+    solver: str = "lm",
+    dtype: str = "float64",
+    free=None,
+    max_steps: int = 200,
+    rtol: float | None = None,
+    atol: float | None = None,
+    mode: str | None = None,
+    weights=None,
+    loss: str = "linear",
+    loss_scale: float = 0.05,
+    subsample: float = 1.0,
+    learning_rate: float = 0.02,
+    progress: bool = False,
+    gbufs=None,
+) -> FitResult:
+    """Fit the free parameters of `scene` (a Scene or a path to scene.json) to `images`
+    (linear float (H, W, 3) arrays, one per view; read from the scene's files if None).
+
+    `free` overrides the scene's free list; "auto" frees every parameter the images
+    determine.  `solver` is one of SOLVERS; `dtype` "float32" or "float64" is the working
+    precision (the final analysis is always float64).  Bad input raises InvlightError.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(scene, Scene):
+        scene = load_scene(scene)
+    if images is None:
+        images = load_images(scene)
+    if dtype not in ("float32", "float64"):
+        raise InvlightError(f"dtype: must be float32 or float64; got {dtype!r}")
+    if loss not in LOSSES:
+        raise InvlightError(f"loss: must be one of {', '.join(LOSSES)}; got {loss!r}")
+    if not 0 < subsample <= 1:
+        raise InvlightError(f"subsample: must lie in (0, 1]; got {subsample}")
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    jdtype = jnp.float64 if dtype == "float64" else jnp.float32
+    rtol = (1e-10 if dtype == "float64" else 1e-6) if rtol is None else rtol
+    atol = (1e-14 if dtype == "float64" else 1e-9) if atol is None else atol
+    auto = free == "auto" or free == ["auto"]
+    groups = all_groups(scene) if auto else (scene.free if free is None else list(free))
+    if not groups:
+        raise InvlightError("free: no parameter is free; name some with --free or in scene.json")
+    params = expand(scene, groups)
+    gbufs = gbuffers(scene) if gbufs is None else gbufs
+    u_start = np.array([to_unconstrained(_start(scene, p), p) for p in params])
+    spot = any(p.field == "spot_cutoff" for p in params)
+    smoothing0 = SPOT_SCHEDULE[-2] if spot else 0.0
+
+    # The Jacobian at the start, in float64: column scales and the gauges.
+    problem64 = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
+    objective = _Objective(scene, tuple(params), loss, loss_scale, spot, False)
+    ones = np.ones(len(params))
+    J0 = _jacobian(objective, np.zeros(len(params)), (problem64, u_start, ones, SPOT_SCHEDULE[0]))
+    warnings: list[str] = []
+    names = [p.name for p in params]
+    gauges = find_gauges(J0, names)
+    held = {g.held for g in gauges}
+    undetermined = {i for g in gauges for i in g.members}
+    for g in gauges:
+        warnings.append(_gauge_warning(g, names, scene, params))
+    active = [i for i in range(len(params)) if i not in held]
+    if not active:
+        raise InvlightError("free: the images determine none of the free parameters")
+    norms = np.linalg.norm(J0[:, active], axis=0)
+    d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
+
+    sub = [params[i] for i in active]
+    u0 = u_start[active]
+    problem = make_problem(
+        scene, images, gbufs, mode=mode, dtype=jdtype, weights=weights, subsample=subsample
+    )
+    objective = _Objective(scene, tuple(sub), loss, loss_scale, spot, solver in ("bfgs", "adam"))
+    opt = _make_solver(solver, rtol, atol, learning_rate)
+    cast = lambda x: jnp.asarray(x, jdtype)  # noqa: E731
+    z = cast(np.zeros(len(sub)))
+    best = {"cost": math.inf, "z": z}
+
+    def on_cost(z, cost):
+        if cost < best["cost"]:
+            best.update(cost=cost, z=z)
+
+    bar = _Progress(bool(progress), progress == "verbose")
+    steps, status, result = 0, "max_steps", None
+    values = np.array([_start(scene, p) for p in params])
+    resolution = np.zeros(len(params))
+    exact = scene
+    try:
+        if spot:
+            # Anneal the cone's edge with loose tolerances: each stage only brings the next
+            # one close.  Then GL's exact edge, where the cutoff's derivative is zero: a 1-D
+            # search places each cutoff, and the rest is refitted with it held.
+            coarse = _make_solver(solver, 1e-4, 1e-8, learning_rate)
+            for width in SPOT_SCHEDULE[:-1]:
+                args = (problem, cast(u0), cast(d), cast(width))
+                z, n, status, result = _solve(
+                    coarse,
+                    objective,
+                    z,
+                    args,
+                    min(60, max_steps - steps),
+                    bar,
+                    f"edge {width:g} deg  ",
+                    on_cost,
+                )
+                steps += n
+            values[active] = _values(sub, u0 + d * np.asarray(z, np.float64))
+            rest = [i for i in active if params[i].field != "spot_cutoff"]
+            for _ in range(2):
+                exact = _with_values(scene, [params[i] for i in active], values[active])
+                for i in active:
+                    if params[i].field == "spot_cutoff":
+                        values[i], resolution[i] = _search_cutoff(
+                            exact, params[i], values[i], problem, loss, loss_scale
+                        )
+                        exact = _with_values(exact, [params[i]], values[i : i + 1])
+                z, n, status, result = _fit_stage(
+                    exact,
+                    [params[i] for i in rest],
+                    values[rest],
+                    d[[active.index(i) for i in rest]],
+                    problem,
+                    opt,
+                    loss,
+                    loss_scale,
+                    jdtype,
+                    max_steps - steps,
+                    bar,
+                    on_cost,
+                )
+                steps += n
+                values[rest] = z
+        else:
+            args = (problem, cast(u0), cast(d), cast(0.0))
+            z, steps, status, result = _solve(opt, objective, z, args, max_steps, bar, "", on_cost)
+            values[active] = _values(sub, u0 + d * np.asarray(z, np.float64))
+    except KeyboardInterrupt:
+        status = "interrupted"
+        if not spot:
+            values[active] = _values(sub, u0 + d * np.asarray(best["z"], np.float64))
+    finally:
+        bar.close()
+
+    u = np.array(
+        [
+            to_unconstrained(v, p) if p.lo == -math.inf or p.lo < v < p.hi else 0.0
+            for v, p in zip(values, params)
+        ]
+    )
+    u = np.array([_u_exact(v, p) for v, p in zip(values, params)])
+    final = _Objective(scene, tuple(params), "linear", loss_scale, spot, False)
+    zero = np.zeros(len(params))
+    r = np.asarray(final.residuals(jnp.asarray(zero), (problem64, u, ones, 0.0)))
+    # The Jacobian at the narrowest smoothed edge: at GL's exact edge the cutoff's column
+    # is zero, though the images do determine it (to about a pixel).
+    J = _jacobian(final, zero, (problem64, u, ones, smoothing0))[:, active]
+    # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
+    for g in find_gauges(J, [names[i] for i in active]):
+        members = {active[i] for i in g.members}
+        undetermined |= members
+        g = Degeneracy(tuple(active[i] for i in g.members), active[g.held])
+        warnings.append(_gauge_warning(g, names, scene, params, held_now=False))
+    cov, sigma2 = covariance(J, r, len(active))
+    dv = np.array(
+        [float(jax.grad(lambda x, p=p: to_value(x, p))(u[k])) for k, p in enumerate(params)]
+    )
+    stderr = np.full(len(params), np.nan)
+    stderr[active] = np.sqrt(np.maximum(np.diag(cov), 0)) * np.abs(dv[active])
+    # A cutoff is known no better than the plateau of its search (uniform: width / sqrt 12).
+    stderr = np.maximum(stderr, resolution / math.sqrt(12))
+    sd = np.sqrt(np.maximum(np.diag(cov), 0))
+    corr = cov / np.outer(np.where(sd > 0, sd, 1), np.where(sd > 0, sd, 1))
+
+    fitted = _with_values(scene, params, values)
+    table = [
+        {
+            "name": p.name,
+            "value": float(values[k]),
+            "start": float(_start(scene, p)),
+            "stderr": None if k in undetermined or not np.isfinite(stderr[k]) else float(stderr[k]),
+            "identifiable": k not in undetermined,
+            "held": k in held,
+        }
+        for k, p in enumerate(params)
+    ]
+    m, n = r.size, len(active)
+    rss = float(r @ r)
+    stats = {
+        "status": status,
+        "solver": solver,
+        "dtype": dtype,
+        "steps": steps,
+        "seconds": time.perf_counter() - t_start,
+        "rmse": math.sqrt(rss / max(m, 1)),
+        "chi2": rss,
+        "reduced_chi2": sigma2,
+        "n_residuals": m,
+        "n_free": n,
+        "aic": m * math.log(max(rss, 1e-300) / m) + 2 * n,
+        "bic": m * math.log(max(rss, 1e-300) / m) + n * math.log(m),
+        "loss": loss,
+        "subsample": subsample,
+        "mode": mode or scene.shading,
+    }
+    if status != "converged":
+        warnings.append(f"the solver stopped before converging ({status}) after {steps} steps")
+    corr_full = np.full((len(params), len(params)), np.nan)
+    corr_full[np.ix_(active, active)] = corr
+    return FitResult(fitted, table, stats, warnings, corr_full, result)
+
+
+def _values(params, u) -> np.ndarray:
+    return np.array([float(to_value(u[k], p)) for k, p in enumerate(params)])
+
+
+def _u_exact(v: float, p: Parameter) -> float:
+    """The unconstrained value of v, without the nudge off the bounds that starts use."""
+    if p.lo == -math.inf:
+        return v
+    if p.hi == math.inf:
+        return math.sqrt((v - p.lo + 1) ** 2 - 1)
+    return math.asin(min(max(2 * (v - p.lo) / (p.hi - p.lo) - 1, -1.0), 1.0))
+
+
+def _with_values(scene, params, values):
+    """`scene` with the given parameters set, concretely (NumPy)."""
+    material, lights, light_model = records(scene, params, jnp.asarray(values, jnp.float64))
+    to_np = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), t)  # noqa: E731
+    return scene.replace(
+        material=to_np(material),
+        lights=tuple(to_np(li) for li in lights),
+        light_model=to_np(light_model),
+    )
+
+
+def _search_cutoff(
+    scene, p: Parameter, value, problem, loss, loss_scale, span=0.5, n=41, rounds=4
+) -> tuple[float, float]:
+    """The cutoff minimising the exact (step-edged) cost, by a nested grid search.
+
+    The cost is piecewise constant in the cutoff (it changes only as pixels or vertices
+    cross the cone's edge), so the search keeps the middle of the best plateau.
+    """
+
+    @jax.jit
+    def costs(candidates, problem):
+        def one(c):
+            m, ls, lm = records(scene, [p], c[None])
+            r = residuals(m, ls, lm, problem, loss=loss, loss_scale=loss_scale)
+            return jnp.sum(r * r)
+
+        return jax.lax.map(one, candidates)
+
+    dtype = problem.observed[0].dtype
+    for _ in range(rounds):
+        grid = np.clip(value + np.linspace(-span, span, n), p.lo, p.hi)
+        cost = np.asarray(costs(jnp.asarray(grid, dtype), problem))
+        best = np.flatnonzero(cost <= cost.min() * (1 + 1e-12) + 1e-300)
+        lo, hi = grid[max(best[0] - 1, 0)], grid[min(best[-1] + 1, n - 1)]
+        value = float(0.5 * (grid[best[0]] + grid[best[-1]]))
+        span = (hi - lo) / 2
+    # The plateau's width is the resolution the images give the cutoff.
+    return value, float(hi - lo)
+
+
+def _fit_stage(
+    scene, params, values, d, problem, opt, loss, loss_scale, dtype, max_steps, bar, on_cost
+):
+    """Fit `params` from `values` with everything else as in `scene`."""
+    objective = _Objective(
+        scene, tuple(params), loss, loss_scale, False, isinstance(opt, optx.AbstractMinimiser)
+    )
+    u0 = np.array([_u_exact(v, p) for v, p in zip(values, params)])
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    args = (problem, cast(u0), cast(d), cast(0.0))
+    z, n, status, result = _solve(
+        opt, objective, cast(np.zeros(len(params))), args, max_steps, bar, "exact edge  ", on_cost
+    )
+    return _values(params, u0 + d * np.asarray(z, np.float64)), n, status, result
+
+
+def _start(scene, p: Parameter) -> float:
+    v = group_value(scene, p.group)
+    return float(v if p.index is None else v[p.index])
+
+
+def _jacobian(objective, z, args) -> np.ndarray:
+    return np.asarray(jax.jit(jax.jacfwd(objective.residuals))(jnp.asarray(z), args))
+
+
+def _gauge_warning(g, names, scene, params, held_now=True) -> str:
+    members = ", ".join(names[i] for i in g.members)
+    if len(g.members) == 1:
+        what = f"{members} has no effect on the images"
+    else:
+        what = f"{members}: the images determine only a combination of these"
+    if held_now:
+        return f"{what}; held {names[g.held]} at its scene value {_start(scene, params[g.held]):g}"
+    return f"{what} (at the solution); their values are not measured"
+
+
+def write_json(path, data) -> None:
+    """Write JSON atomically: a complete file or none."""
+    write_atomically(Path(path), lambda tmp: tmp.write_text(json.dumps(data, indent=2) + "\n"))

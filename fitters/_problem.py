@@ -1,0 +1,121 @@
+"""The least-squares problem: residuals of predicted against observed covered pixels.
+
+Observed images are linear (sRGB ones were decoded on load).  In a clamped (LDR) scene a
+pixel channel at the clip level (>= 1) says only "at least this bright": it is censored,
+contributing pred - obs only when the prediction is darker, nothing when brighter.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from invlight import InvlightError
+from invlight._render import ViewData, prepare, shade_view
+
+__all__ = ["Problem", "make_problem", "predicted", "residuals"]
+
+LOSSES = ("linear", "huber", "cauchy")
+
+
+class Problem(eqx.Module):
+    """The constant arrays of a fit (jit arguments, not baked-in constants)."""
+
+    data: list[ViewData]
+    observed: list[jax.Array]  # (K, 3) per view
+    censored: list[jax.Array]  # (K, 3) bool per view
+    weights: list[jax.Array]  # () sqrt of each view's weight
+
+
+def make_problem(
+    scene,
+    images,
+    gbufs,
+    *,
+    mode=None,
+    dtype=jnp.float64,
+    weights=None,
+    subsample: float = 1.0,
+    seed: int = 0,
+) -> Problem:
+    if len(images) != len(scene.views):
+        raise InvlightError(f"images: {len(images)} given for {len(scene.views)} views")
+    weights = [1.0] * len(scene.views) if weights is None else list(weights)
+    if len(weights) != len(scene.views) or any(not (w >= 0) for w in weights):
+        raise InvlightError(f"weights: need one weight >= 0 per view; got {weights}")
+    data = prepare(scene, mode, dtype, gbufs)
+    rng = np.random.default_rng(seed)
+    observed, censored, keep_all = [], [], []
+    for i, (gb, image, view) in enumerate(zip(gbufs, images, scene.views)):
+        image = np.asarray(image)
+        if image.shape != (view.height, view.width, 3):
+            raise InvlightError(
+                f"images[{i}]: shape {image.shape}, the scene says {(view.height, view.width, 3)}"
+            )
+        obs = image.reshape(-1, 3)[gb.pixel]
+        if not np.all(np.isfinite(obs)):
+            raise InvlightError(f"{view.image}: non-finite pixel values on the mesh")
+        keep = np.ones(len(obs), bool)
+        if subsample < 1.0:
+            keep = rng.random(len(obs)) < subsample
+        keep_all.append(keep)
+        observed.append(jnp.asarray(obs[keep], dtype))
+        censored.append(jnp.asarray((obs[keep] >= 1.0) & scene.light_model.clamp))
+    if sum(len(o) for o in observed) == 0:
+        raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
+    if subsample < 1.0:
+        data = [_subset(d, k) for d, k in zip(data, keep_all)]
+    return Problem(data, observed, censored, [jnp.asarray(np.sqrt(w), dtype) for w in weights])
+
+
+def _subset(d: ViewData, keep) -> ViewData:
+    if d.corners is None:
+        return eqx.tree_at(
+            lambda v: (v.positions, v.normals), d, (d.positions[keep], d.normals[keep])
+        )
+    return eqx.tree_at(lambda v: (v.corners, v.weights), d, (d.corners[keep], d.weights[keep]))
+
+
+def predicted(material, lights, light_model, problem: Problem, spot_smoothing=None):
+    return [shade_view(material, lights, light_model, d, spot_smoothing) for d in problem.data]
+
+
+def _robust(r, loss: str, scale: float):
+    """Residuals whose squares are the robust loss rho(r^2) (scipy's convention)."""
+    if loss == "linear":
+        return r
+    z = (r / scale) ** 2
+    if loss == "huber":
+        rho = jnp.where(z <= 1, z, 2 * jnp.sqrt(jnp.where(z <= 1, 1, z)) - 1)
+    else:  # cauchy
+        rho = jnp.log1p(z)
+    # sign(r) sqrt(rho) scale, with a double where so the root's derivative at 0 is finite.
+    positive = rho > 0
+    root = jnp.sqrt(jnp.where(positive, rho, 1))
+    return jnp.where(positive, jnp.sign(r) * root * scale, 0)
+
+
+def residuals(
+    material,
+    lights,
+    light_model,
+    problem: Problem,
+    *,
+    spot_smoothing=None,
+    loss: str = "linear",
+    loss_scale: float = 0.05,
+):
+    """One flat residual vector over every kept pixel channel of every view."""
+    out = []
+    for pred, obs, cens, w in zip(
+        predicted(material, lights, light_model, problem, spot_smoothing),
+        problem.observed,
+        problem.censored,
+        problem.weights,
+    ):
+        r = pred - obs
+        r = jnp.where(cens, jnp.minimum(r, 0), r)
+        out.append(w * r.reshape(-1))
+    return _robust(jnp.concatenate(out), loss, loss_scale)
