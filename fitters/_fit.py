@@ -63,6 +63,7 @@ class FitResult:
     warnings: list[str]
     correlation: np.ndarray | None = None
     result: object = None  # the optimistix RESULTS code of the last solve
+    history: list[float] = dataclasses.field(default_factory=list)  # cost after each step
 
     @property
     def converged(self) -> bool:
@@ -118,9 +119,12 @@ class _Objective(eqx.Module):
     loss_scale: float = eqx.field(static=True)
     spot: bool = eqx.field(static=True)  # whether to pass the annealed spot smoothing
     scalar: bool = eqx.field(static=True)
+    # Which entries of u the solver moves (all when None); the others stay at u0, which is
+    # an argument, so held values (a searched cutoff) change without recompiling.
+    moving: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
     def values(self, z, u0, d):
-        u = u0 + d * z
+        u = u0 + d * z if self.moving is None else u0.at[jnp.array(self.moving)].add(d * z)
         return jnp.stack([to_value(u[k], p) for k, p in enumerate(self.params)])
 
     def residuals(self, z, args):
@@ -176,6 +180,20 @@ class _Progress:
             sys.stderr.write("\n")
 
 
+_STATIC: dict = {}
+
+
+@eqx.filter_jit
+def _step(solver, objective, z, state, args):
+    """One solver step; compiled once per (solver, objective, shapes), reused by every
+    stage and every call."""
+    options, tags = {}, frozenset()
+    z, state, _ = solver.step(objective, z, args, options, state, tags)
+    state = _cast_floats(state, z.dtype)
+    done, result = solver.terminate(objective, z, args, options, state, tags)
+    return z, state, done, result, _cost(state)
+
+
 def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost):
     """Run `solver` from z0 as a loop of jitted steps.  Returns (z, steps, status, result)."""
     options, tags = {}, frozenset()
@@ -183,17 +201,15 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost):
     # optimistix makes some scalars of its state (the trust region's step size) in the
     # default float type; with x64 on they would turn a float32 solve into a mixed one.
     state = _cast_floats(solver.init(objective, z0, args, options, f_struct, None, tags), z0.dtype)
-
-    @eqx.filter_jit
-    def step(z, state, args):
-        z, state, _ = solver.step(objective, z, args, options, state, tags)
-        state = _cast_floats(state, z.dtype)
-        done, result = solver.terminate(objective, z, args, options, state, tags)
-        return z, state, done, result, _cost(state)
+    # A new state carries a new linearisation jaxpr, which jit compares by identity: reuse
+    # the first one's static parts, so that later stages and fits hit the compiled step.
+    key = (solver, objective, jax.tree_util.tree_structure(args))
+    static = _STATIC.setdefault(key, eqx.filter(state, eqx.is_array, inverse=True))
+    state = eqx.combine(eqx.filter(state, eqx.is_array), static)
 
     z, steps, status, result = z0, 0, "max_steps", optx.RESULTS.successful
     while steps < max_steps:
-        z_new, state, done, result, cost = step(z, state, args)
+        z_new, state, done, result, cost = _step(solver, objective, z, state, args)
         steps += 1
         size = float(jnp.max(jnp.abs(z_new - z)))
         z = z_new
@@ -259,9 +275,9 @@ def fit(
 
     # The Jacobian at the start, in float64: column scales and the gauges.
     problem64 = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
-    objective = _Objective(scene, tuple(params), loss, loss_scale, spot, False)
+    analysis = _Objective(scene, tuple(params), "linear", loss_scale, spot, False)
     ones = np.ones(len(params))
-    J0 = _jacobian(objective, np.zeros(len(params)), (problem64, u_start, ones, SPOT_SCHEDULE[0]))
+    J0 = _jacobian(analysis, np.zeros(len(params)), (problem64, u_start, ones, SPOT_SCHEDULE[0]))
     warnings: list[str] = []
     names = [p.name for p in params]
     gauges = find_gauges(J0, names)
@@ -276,94 +292,82 @@ def fit(
     d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
 
     sub = [params[i] for i in active]
-    u0 = u_start[active]
     problem = make_problem(
         scene, images, gbufs, mode=mode, dtype=jdtype, weights=weights, subsample=subsample
     )
-    objective = _Objective(scene, tuple(sub), loss, loss_scale, spot, solver in ("bfgs", "adam"))
+    scalar = solver in ("bfgs", "adam")
     opt = _make_solver(solver, rtol, atol, learning_rate)
     cast = lambda x: jnp.asarray(x, jdtype)  # noqa: E731
-    z = cast(np.zeros(len(sub)))
-    best = {"cost": math.inf, "z": z}
-
-    def on_cost(z, cost):
-        if cost < best["cost"]:
-            best.update(cost=cost, z=z)
+    history: list[float] = []
+    best = {"cost": math.inf, "u": u_start[active]}
 
     bar = _Progress(bool(progress), progress == "verbose")
     steps, status, result = 0, "max_steps", None
-    values = np.array([_start(scene, p) for p in params])
     resolution = np.zeros(len(params))
-    exact = scene
+    u = u_start[active].copy()
+
+    def run(solver_, objective, moving, width, limit, stage):
+        """One solve from u over the entries `moving`; updates u."""
+        nonlocal steps
+        best["cost"] = math.inf  # each stage has its own objective
+
+        def on_cost(z, cost):
+            history.append(cost)
+            if cost < best["cost"]:
+                best.update(cost=cost, u=_moved(u, moving, d, z))
+
+        args = (problem, cast(u), cast(d[list(moving)]), cast(width))
+        z, n, status_, result_ = _solve(
+            solver_, objective, cast(np.zeros(len(moving))), args, limit, bar, stage, on_cost
+        )
+        steps += n
+        u[:] = _moved(u, moving, d, z)
+        return status_, result_
+
+    everything = tuple(range(len(sub)))
     try:
         if spot:
             # Anneal the cone's edge with loose tolerances: each stage only brings the next
             # one close.  Then GL's exact edge, where the cutoff's derivative is zero: a 1-D
-            # search places each cutoff, and the rest is refitted with it held.
+            # search places each cutoff, and the rest is refitted with the cutoffs held.
             coarse = _make_solver(solver, 1e-4, 1e-8, learning_rate)
+            smooth = _Objective(scene, tuple(sub), loss, loss_scale, True, scalar, everything)
             for width in SPOT_SCHEDULE[:-1]:
-                args = (problem, cast(u0), cast(d), cast(width))
-                z, n, status, result = _solve(
+                status, result = run(
                     coarse,
-                    objective,
-                    z,
-                    args,
+                    smooth,
+                    everything,
+                    width,
                     min(60, max_steps - steps),
-                    bar,
                     f"edge {width:g} deg  ",
-                    on_cost,
                 )
-                steps += n
-            values[active] = _values(sub, u0 + d * np.asarray(z, np.float64))
-            rest = [i for i in active if params[i].field != "spot_cutoff"]
+            cutoffs = [k for k, p in enumerate(sub) if p.field == "spot_cutoff"]
+            rest = tuple(k for k in everything if k not in cutoffs)
+            exact = _Objective(scene, tuple(sub), loss, loss_scale, True, scalar, rest)
             for _ in range(2):
-                exact = _with_values(scene, [params[i] for i in active], values[active])
-                for i in active:
-                    if params[i].field == "spot_cutoff":
-                        values[i], resolution[i] = _search_cutoff(
-                            exact, params[i], values[i], problem, loss, loss_scale
-                        )
-                        exact = _with_values(exact, [params[i]], values[i : i + 1])
-                z, n, status, result = _fit_stage(
-                    exact,
-                    [params[i] for i in rest],
-                    values[rest],
-                    d[[active.index(i) for i in rest]],
-                    problem,
-                    opt,
-                    loss,
-                    loss_scale,
-                    jdtype,
-                    max_steps - steps,
-                    bar,
-                    on_cost,
-                )
-                steps += n
-                values[rest] = z
+                for k in cutoffs:
+                    u[k], resolution[active[k]] = _search_cutoff(
+                        exact, k, sub[k], u, d[list(rest)], problem, cast
+                    )
+                if rest:
+                    status, result = run(opt, exact, rest, 0.0, max_steps - steps, "exact edge  ")
         else:
-            args = (problem, cast(u0), cast(d), cast(0.0))
-            z, steps, status, result = _solve(opt, objective, z, args, max_steps, bar, "", on_cost)
-            values[active] = _values(sub, u0 + d * np.asarray(z, np.float64))
+            objective = _Objective(scene, tuple(sub), loss, loss_scale, False, scalar, everything)
+            status, result = run(opt, objective, everything, 0.0, max_steps, "")
     except KeyboardInterrupt:
         status = "interrupted"
-        if not spot:
-            values[active] = _values(sub, u0 + d * np.asarray(best["z"], np.float64))
+        u[:] = best["u"]
     finally:
         bar.close()
+    values = np.array([_start(scene, p) for p in params])
+    values[active] = _values(sub, u)
 
-    u = np.array(
-        [
-            to_unconstrained(v, p) if p.lo == -math.inf or p.lo < v < p.hi else 0.0
-            for v, p in zip(values, params)
-        ]
-    )
     u = np.array([_u_exact(v, p) for v, p in zip(values, params)])
-    final = _Objective(scene, tuple(params), "linear", loss_scale, spot, False)
     zero = np.zeros(len(params))
-    r = np.asarray(final.residuals(jnp.asarray(zero), (problem64, u, ones, 0.0)))
+    r = np.asarray(analysis.residuals(jnp.asarray(zero), (problem64, u, ones, 0.0)))
     # The Jacobian at the narrowest smoothed edge: at GL's exact edge the cutoff's column
     # is zero, though the images do determine it (to about a pixel).
-    J = _jacobian(final, zero, (problem64, u, ones, smoothing0))[:, active]
+    J = _jacobian(analysis, zero, (problem64, u, ones, smoothing0))[:, active]
     # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
     for g in find_gauges(J, [names[i] for i in active]):
         members = {active[i] for i in g.members}
@@ -416,7 +420,7 @@ def fit(
         warnings.append(f"the solver stopped before converging ({status}) after {steps} steps")
     corr_full = np.full((len(params), len(params)), np.nan)
     corr_full[np.ix_(active, active)] = corr
-    return FitResult(fitted, table, stats, warnings, corr_full, result)
+    return FitResult(fitted, table, stats, warnings, corr_full, result, history)
 
 
 def _values(params, u) -> np.ndarray:
@@ -443,50 +447,43 @@ def _with_values(scene, params, values):
     )
 
 
-def _search_cutoff(
-    scene, p: Parameter, value, problem, loss, loss_scale, span=0.5, n=41, rounds=4
-) -> tuple[float, float]:
-    """The cutoff minimising the exact (step-edged) cost, by a nested grid search.
+def _moved(u, moving, d, z) -> np.ndarray:
+    out = np.array(u, np.float64)
+    out[list(moving)] += d[list(moving)] * np.asarray(z, np.float64)
+    return out
+
+
+@eqx.filter_jit
+def _costs(objective, u_rows, args):
+    """The exact cost at each row of u (one forward evaluation each, in sequence)."""
+    problem, d, smoothing = args
+
+    def one(u):
+        r = objective.residuals(jnp.zeros_like(d), (problem, u, d, smoothing))
+        return jnp.sum(r * r)
+
+    return jax.lax.map(one, u_rows)
+
+
+def _search_cutoff(objective, k, p: Parameter, u, d, problem, cast, span=0.5, n=41, rounds=4):
+    """The cutoff minimising the exact (step-edged) cost, by a nested grid search, as
+    (u of the cutoff, the width of the plateau it sits in, in degrees).
 
     The cost is piecewise constant in the cutoff (it changes only as pixels or vertices
-    cross the cone's edge), so the search keeps the middle of the best plateau.
+    cross the cone's edge), so the search keeps the middle of the best plateau; its width
+    is the resolution the images give the cutoff.
     """
-
-    @jax.jit
-    def costs(candidates, problem):
-        def one(c):
-            m, ls, lm = records(scene, [p], c[None])
-            r = residuals(m, ls, lm, problem, loss=loss, loss_scale=loss_scale)
-            return jnp.sum(r * r)
-
-        return jax.lax.map(one, candidates)
-
-    dtype = problem.observed[0].dtype
+    value = float(to_value(u[k], p))
     for _ in range(rounds):
         grid = np.clip(value + np.linspace(-span, span, n), p.lo, p.hi)
-        cost = np.asarray(costs(jnp.asarray(grid, dtype), problem))
+        rows = np.tile(u, (n, 1))
+        rows[:, k] = [_u_exact(c, p) for c in grid]
+        cost = np.asarray(_costs(objective, cast(rows), (problem, cast(d), cast(0.0))))
         best = np.flatnonzero(cost <= cost.min() * (1 + 1e-12) + 1e-300)
         lo, hi = grid[max(best[0] - 1, 0)], grid[min(best[-1] + 1, n - 1)]
         value = float(0.5 * (grid[best[0]] + grid[best[-1]]))
         span = (hi - lo) / 2
-    # The plateau's width is the resolution the images give the cutoff.
-    return value, float(hi - lo)
-
-
-def _fit_stage(
-    scene, params, values, d, problem, opt, loss, loss_scale, dtype, max_steps, bar, on_cost
-):
-    """Fit `params` from `values` with everything else as in `scene`."""
-    objective = _Objective(
-        scene, tuple(params), loss, loss_scale, False, isinstance(opt, optx.AbstractMinimiser)
-    )
-    u0 = np.array([_u_exact(v, p) for v, p in zip(values, params)])
-    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    args = (problem, cast(u0), cast(d), cast(0.0))
-    z, n, status, result = _solve(
-        opt, objective, cast(np.zeros(len(params))), args, max_steps, bar, "exact edge  ", on_cost
-    )
-    return _values(params, u0 + d * np.asarray(z, np.float64)), n, status, result
+    return _u_exact(value, p), float(hi - lo)
 
 
 def _start(scene, p: Parameter) -> float:
@@ -494,8 +491,13 @@ def _start(scene, p: Parameter) -> float:
     return float(v if p.index is None else v[p.index])
 
 
+@eqx.filter_jit
+def _jacobian_jit(objective, z, args):
+    return jax.jacfwd(objective.residuals)(z, args)
+
+
 def _jacobian(objective, z, args) -> np.ndarray:
-    return np.asarray(jax.jit(jax.jacfwd(objective.residuals))(jnp.asarray(z), args))
+    return np.asarray(_jacobian_jit(objective, jnp.asarray(z), args))
 
 
 def _gauge_warning(g, names, scene, params, held_now=True) -> str:
