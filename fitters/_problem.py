@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from invlight import InvlightError
-from invlight._render import ViewData, prepare, shade_view
+from invlight._render import Frames, prepare, shade_frames
 
 __all__ = ["Problem", "make_problem", "predicted", "residuals"]
 
@@ -23,7 +23,7 @@ LOSSES = ("linear", "huber", "cauchy")
 class Problem(eqx.Module):
     """The constant arrays of a fit (jit arguments, not baked-in constants)."""
 
-    data: list[ViewData]
+    frames: Frames
     observed: list[jax.Array]  # (K, 3) per view
     censored: list[jax.Array]  # (K, 3) bool per view
     weights: list[jax.Array]  # () sqrt of each view's weight
@@ -45,41 +45,30 @@ def make_problem(
     weights = [1.0] * len(scene.views) if weights is None else list(weights)
     if len(weights) != len(scene.views) or any(not (w >= 0) for w in weights):
         raise InvlightError(f"weights: need one weight >= 0 per view; got {weights}")
-    data = prepare(scene, mode, dtype, gbufs)
     rng = np.random.default_rng(seed)
-    observed, censored, keep_all = [], [], []
+    observed, censored, keep = [], [], []
     for i, (gb, image, view) in enumerate(zip(gbufs, images, scene.views)):
         image = np.asarray(image)
         if image.shape != (view.height, view.width, 3):
             raise InvlightError(
-                f"images[{i}]: shape {image.shape}, the scene says {(view.height, view.width, 3)}"
+                f"{view.image}: image is {image.shape[1::-1]} (WxH) with shape {image.shape}; "
+                f"the scene says {view.width}x{view.height} RGB"
             )
         obs = image.reshape(-1, 3)[gb.pixel]
         if not np.all(np.isfinite(obs)):
             raise InvlightError(f"{view.image}: non-finite pixel values on the mesh")
-        keep = np.ones(len(obs), bool)
-        if subsample < 1.0:
-            keep = rng.random(len(obs)) < subsample
-        keep_all.append(keep)
-        observed.append(jnp.asarray(obs[keep], dtype))
-        censored.append(jnp.asarray((obs[keep] >= 1.0) & scene.light_model.clamp))
+        k = rng.random(len(obs)) < subsample if subsample < 1.0 else np.ones(len(obs), bool)
+        keep.append(k)
+        observed.append(jnp.asarray(obs[k], dtype))
+        censored.append(jnp.asarray((obs[k] >= 1.0) & scene.light_model.clamp))
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
-    if subsample < 1.0:
-        data = [_subset(d, k) for d, k in zip(data, keep_all)]
-    return Problem(data, observed, censored, [jnp.asarray(np.sqrt(w), dtype) for w in weights])
-
-
-def _subset(d: ViewData, keep) -> ViewData:
-    if d.corners is None:
-        return eqx.tree_at(
-            lambda v: (v.positions, v.normals), d, (d.positions[keep], d.normals[keep])
-        )
-    return eqx.tree_at(lambda v: (v.corners, v.weights), d, (d.corners[keep], d.weights[keep]))
+    frames = prepare(scene, mode, dtype, gbufs, keep)
+    return Problem(frames, observed, censored, [jnp.asarray(np.sqrt(w), dtype) for w in weights])
 
 
 def predicted(material, lights, light_model, problem: Problem, spot_smoothing=None):
-    return [shade_view(material, lights, light_model, d, spot_smoothing) for d in problem.data]
+    return shade_frames(material, lights, light_model, problem.frames, spot_smoothing)
 
 
 def _robust(r, loss: str, scale: float):

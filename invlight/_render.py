@@ -1,14 +1,19 @@
 """Rendering: the lighting equation evaluated over each view's covered pixels.
 
-Geometry is fixed, so everything about it is computed once per view (`prepare`) and kept
-as constants; only shading runs per evaluation, on the compact set of covered pixels
+Geometry is fixed, so everything about it is computed once (`prepare`) and kept as
+constant arrays; only shading runs per evaluation, on the compact set of covered pixels
 (fragment mode) or of the vertices their triangles use (vertex mode).
 
-- fragment: the equation per pixel, at the interpolated eye-space point, with the
-  interpolated, renormalised normal.
+- fragment: the equation per pixel, at the interpolated point, with the interpolated,
+  renormalised normal.
 - vertex: the equation per mesh vertex (normals normalised, as with GL_NORMALIZE),
   clamped per vertex when the light model clamps, then interpolated across each triangle
   with perspective-correct barycentrics: what fixed-function GL does.
+
+GL lights in eye space.  The equation is invariant under rotations and translations, so
+views whose matrix is rigid (look-at cameras) are shaded together in world space, with
+each point's own vector to the eye: one evaluation (and one compiled graph) for all of
+them.  A view with any other matrix (a scale, a shear) is shaded in its own eye space.
 """
 
 from __future__ import annotations
@@ -25,27 +30,42 @@ from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
 from ._shade import shade
 
-__all__ = ["ViewData", "gbuffers", "light_to_eye", "prepare", "render", "shade_view"]
+__all__ = ["Frames", "gbuffers", "light_to_eye", "prepare", "render", "shade_frames"]
 
 MODES = ("fragment", "vertex")
+_IDENTITY = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
 
 
-class ViewData(eqx.Module):
-    """The constant, compact inputs of shading one view.
+class Chunk(eqx.Module):
+    """Points shaded together, in the frame that `frame` (static, world -> frame) names.
 
-    fragment: `positions`/`normals` are the K covered pixels' eye-space points.
-    vertex: they are the M vertices used by the covered triangles, and each covered
-    pixel blends the colours of `corners` (K, 3) with `weights` (K, 3).
+    fragment: the points are the covered pixels.  vertex: they are the vertices the
+    covered triangles use, and each pixel blends the colours of `corners` with `weights`.
     """
 
-    positions: jax.Array
-    normals: jax.Array
-    # The view matrix is static (a hashable tuple), so that under jit the lights moved by
-    # it stay concrete and `shade` can still leave out what they do not use.
-    view: tuple[tuple[float, ...], ...] = eqx.field(static=True)
-    corners: jax.Array | None = None
-    weights: jax.Array | None = None
-    orthographic: bool = eqx.field(default=False, static=True)
+    positions: jax.Array  # (M, 3)
+    normals: jax.Array  # (M, 3)
+    eye: jax.Array | None  # (M, 3) unit vectors to the eye; None: GL's eye-space E
+    orthographic: jax.Array | bool  # (M, 1) per point, or one bool
+    frame: tuple[tuple[float, ...], ...] = eqx.field(static=True)
+    corners: jax.Array | None = None  # (K, 3) indices into positions
+    weights: jax.Array | None = None  # (K, 3) perspective-correct barycentrics
+
+
+class Frames(eqx.Module):
+    """All views' shading inputs; `counts` (static) is each view's number of pixels."""
+
+    chunks: list[Chunk]
+    counts: tuple[int, ...] = eqx.field(static=True)
+
+
+def _static(m) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(x) for x in row) for row in np.asarray(m))
+
+
+def _unit_rows(v):
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    return v / np.where(n > 0, n, 1)
 
 
 def _transform(m, x):
@@ -71,86 +91,130 @@ def gbuffers(scene) -> list[GBuffer]:
     ]
 
 
-def _static(m) -> tuple[tuple[float, ...], ...]:
-    return tuple(tuple(float(x) for x in row) for row in np.asarray(m))
+def _is_rigid(view) -> bool:
+    R = np.asarray(view, np.float64)[:3, :3]
+    return bool(np.allclose(R.T @ R, np.eye(3), atol=1e-9))
 
 
-def _unit_rows(v):
-    n = np.linalg.norm(v, axis=1, keepdims=True)
-    return v / np.where(n > 0, n, 1)
-
-
-def _view_data(scene, view, gb: GBuffer, mode: str, dtype) -> ViewData:
-    ortho = is_orthographic(view.projection)
-    if mode == "fragment":
-        return ViewData(
-            jnp.asarray(gb.position_eye, dtype),
-            jnp.asarray(gb.normal_eye, dtype),
-            _static(view.view),
-            orthographic=ortho,
-        )
-    faces = np.asarray(scene.mesh.faces)[gb.triangle]
-    used, corners = np.unique(faces, return_inverse=True)
-    V = np.asarray(scene.mesh.vertices, np.float64)[used]
+def _points(scene, view, gb: GBuffer, mode: str, keep, rigid: bool):
+    """(positions, normals, eye or None, corners, weights) of one view in its frame."""
     M = np.asarray(view.view, np.float64)
-    positions = V @ M[:3, :3].T + M[:3, 3]
-    normals = _unit_rows(
-        np.asarray(scene.vertex_normals, np.float64)[used] @ np.linalg.inv(M[:3, :3])
-    )
-    return ViewData(
-        jnp.asarray(positions, dtype),
-        jnp.asarray(normals, dtype),
-        _static(M),
-        corners=jnp.asarray(corners.reshape(-1, 3), jnp.int32),
-        weights=jnp.asarray(gb.barycentric, dtype),
-        orthographic=ortho,
-    )
+    if mode == "fragment":
+        if rigid:
+            P, n = gb.position_world[keep], gb.normal_world[keep]
+        else:
+            P, n = gb.position_eye[keep], gb.normal_eye[keep]
+        corners = weights = None
+    else:
+        faces = np.asarray(scene.mesh.faces)[gb.triangle[keep]]
+        used, corners = np.unique(faces, return_inverse=True)
+        corners, weights = corners.reshape(-1, 3), gb.barycentric[keep]
+        P = np.asarray(scene.mesh.vertices, np.float64)[used]
+        n = np.asarray(scene.vertex_normals, np.float64)[used]
+        if not rigid:
+            # Points move by the view; normals by its inverse transpose: n_eye = n inv(M3).
+            P, n = P @ M[:3, :3].T + M[:3, 3], n @ np.linalg.inv(M[:3, :3])
+        n = _unit_rows(n)
+    if not rigid:
+        return P, n, None, corners, weights
+    # The eye's direction in world space: from each point to the camera centre with a local
+    # viewer, else the eye-space +z axis, which is the rotation's third row.
+    if scene.light_model.local_viewer:
+        centre = -M[:3, :3].T @ M[:3, 3]
+        E = _unit_rows(centre[None, :] - P)
+    else:
+        E = np.broadcast_to(M[2, :3], P.shape)
+    return P, n, E, corners, weights
 
 
-def prepare(scene, mode: str | None = None, dtype=jnp.float32, gbufs=None) -> list[ViewData]:
-    """Per-view shading inputs for `scene` in `mode` (default: the scene's shading)."""
+def prepare(scene, mode: str | None = None, dtype=jnp.float32, gbufs=None, keep=None) -> Frames:
+    """The shading inputs of every view of `scene` in `mode` (default: the scene's).
+
+    `keep`, one boolean mask per view over its covered pixels, shades only those (pixel
+    subsampling for fitters)."""
     mode = scene.shading if mode is None else mode
     if mode not in MODES:
         raise ValueError(f"`mode` must be one of {MODES}; got {mode!r}")
     gbufs = gbuffers(scene) if gbufs is None else gbufs
-    return [_view_data(scene, v, gb, mode, dtype) for v, gb in zip(scene.views, gbufs)]
+    keep = [np.ones(len(gb.pixel), bool) for gb in gbufs] if keep is None else keep
+    # Consecutive rigid views share one world-space chunk; any other view is its own.
+    groups: list[list[int]] = []
+    rigid = [_is_rigid(v.view) for v in scene.views]
+    for i in range(len(scene.views)):
+        if i > 0 and rigid[i] and rigid[i - 1]:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    chunks = [_chunk(scene, [(i, gbufs[i], keep[i]) for i in g], mode, dtype) for g in groups]
+    return Frames(chunks, tuple(int(k.sum()) for k in keep))
 
 
-def shade_view(
+def _chunk(scene, members, mode, dtype) -> Chunk:
+    rigid = _is_rigid(scene.views[members[0][0]].view)
+    parts = [_points(scene, scene.views[i], gb, mode, k, rigid) for i, gb, k in members]
+    ortho = [is_orthographic(scene.views[i].projection) for i, _, _ in members]
+    as_j = lambda x: jnp.asarray(np.concatenate(x), dtype)  # noqa: E731
+    P, n = as_j([p[0] for p in parts]), as_j([p[1] for p in parts])
+    eye = as_j([p[2] for p in parts]) if rigid else None
+    if all(ortho) or not any(ortho):
+        orthographic = bool(ortho[0])
+    else:
+        orthographic = jnp.asarray(
+            np.concatenate([np.full((len(p[0]), 1), o) for p, o in zip(parts, ortho)])
+        )
+    frame = _IDENTITY if rigid else _static(scene.views[members[0][0]].view)
+    if mode == "fragment":
+        return Chunk(P, n, eye, orthographic, frame)
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    corners = np.concatenate([p[3] + o for p, o in zip(parts, offsets)])
+    weights = as_j([p[4] for p in parts])
+    return Chunk(P, n, eye, orthographic, frame, jnp.asarray(corners, jnp.int32), weights)
+
+
+def _shade_chunk(material, lights, light_model, chunk: Chunk, spot_smoothing):
+    moved = lights if chunk.frame == _IDENTITY else [light_to_eye(li, chunk.frame) for li in lights]
+    colours = shade(
+        chunk.positions,
+        chunk.normals,
+        material,
+        moved,
+        light_model,
+        orthographic=chunk.orthographic,
+        spot_smoothing=spot_smoothing,
+        eye=chunk.eye,
+    )
+    if chunk.corners is None:
+        return colours
+    return jnp.einsum("kc,kcd->kd", chunk.weights, colours[chunk.corners])
+
+
+def shade_frames(
     material: Material,
     lights: Sequence[Light],
     light_model: LightModel,
-    data: ViewData,
+    frames: Frames,
     spot_smoothing=None,
-):
-    """Colours of one view's covered pixels, (K, 3); `lights` are in world space."""
-    eye_lights = [light_to_eye(light, data.view) for light in lights]
-    colours = shade(
-        data.positions,
-        data.normals,
-        material,
-        eye_lights,
-        light_model,
-        orthographic=data.orthographic,
-        spot_smoothing=spot_smoothing,
-    )
-    if data.corners is None:
-        return colours
-    return jnp.einsum("kc,kcd->kd", data.weights, colours[data.corners])
+) -> list[jax.Array]:
+    """Colours of each view's (kept) covered pixels, (K_i, 3); `lights` in world space."""
+    colours = [
+        _shade_chunk(material, lights, light_model, c, spot_smoothing) for c in frames.chunks
+    ]
+    flat = colours[0] if len(colours) == 1 else jnp.concatenate(colours)
+    return jnp.split(flat, np.cumsum(frames.counts)[:-1].tolist())
 
 
-def render(scene, *, mode: str | None = None, dtype=jnp.float32, gbufs=None, data=None):
+def render(scene, *, mode: str | None = None, dtype=jnp.float32, gbufs=None, frames=None):
     """One float image (H, W, 3) per view of `scene`, with the scene's parameters.
 
     Background pixels are 0.  `mode` overrides the scene's shading; pass `gbufs` (from
-    `gbuffers`) or `data` (from `prepare`) to reuse the geometry of an earlier call.
+    `gbuffers`) or `frames` (from `prepare`) to reuse the geometry of an earlier call.
     """
     gbufs = gbuffers(scene) if gbufs is None else gbufs
-    data = prepare(scene, mode, dtype, gbufs) if data is None else data
+    frames = prepare(scene, mode, dtype, gbufs) if frames is None else frames
 
     @jax.jit
-    def colours(data):
+    def colours(frames):
         # The scene's parameters are closed over as constants: only what it uses is traced.
-        return [shade_view(scene.material, scene.lights, scene.light_model, d) for d in data]
+        return shade_frames(scene.material, scene.lights, scene.light_model, frames)
 
-    return [gb.scatter(np.asarray(c)) for gb, c in zip(gbufs, colours(data))]
+    return [gb.scatter(np.asarray(c)) for gb, c in zip(gbufs, colours(frames))]

@@ -152,11 +152,14 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
     VP, d = _choose(is_directional, directional, positional)
 
     scale = jnp.ones((1, 1), dtype)
-    seed_rule = model.orthographic_unattenuated and orthographic
-    if not (seed_rule or _equals(light.attenuation, (1.0, 0.0, 0.0))):
+    # The seed's rule: unattenuated in orthographic views (`orthographic` may be per point).
+    seed_rule = orthographic if model.orthographic_unattenuated else False
+    if not (seed_rule is True or _equals(light.attenuation, (1.0, 0.0, 0.0))):
         scale = _choose(
             is_directional, lambda: scale, lambda: _attenuation(c(light.attenuation), d)
         )
+        if seed_rule is not False:
+            scale = jnp.where(seed_rule, 1, scale)
     # The spotlight applies to directional lights too (the spec's VP is their direction;
     # Mesa, the reference, does the same).
     spot_axis = lambda: _normalize(c(light.spot_direction))[0][None, :]  # noqa: E731
@@ -187,18 +190,24 @@ def shade(
     lights: Sequence[Light],
     light_model: LightModel = LightModel(),
     *,
-    orthographic: bool = False,
+    orthographic=False,
     spot_smoothing=None,
+    eye=None,
 ):
     """The colour GL's lighting equation gives each point, shape (N, 3).
 
     `positions` and `normals` are (N, 3) eye-space points and their normals (used as
     given: pass unit normals).  `lights` holds any number of `Light`s whose positions and
     spot directions are already in eye space.  The dtype of `positions` is the working
-    precision.  `orthographic` says the view's projection is orthographic; it matters
-    only with `LightModel(orthographic_unattenuated=True)`.  Clamped to [0, 1] when
-    `light_model.clamp`.  `spot_smoothing` (degrees) softens spot cone edges for fitting
-    (see `_spot`); the default is GL's exact cone.
+    precision.  `orthographic` says the view's projection is orthographic (a bool, or
+    (N, 1) bools per point); it matters only with `LightModel(orthographic_unattenuated=
+    True)`.  Clamped to [0, 1] when `light_model.clamp`.
+
+    For fitters and renderers: `spot_smoothing` (degrees) softens spot cone edges (see
+    `_spot`; the default is GL's exact cone), and `eye` (N, 3) gives the unit vectors to
+    the eye, so that points, normals and lights may be in any frame that a rotation and
+    translation take to eye space (the equation is invariant under them).  By default E is
+    GL's: -P/|P| with a local viewer, (0, 0, 1) otherwise.
     """
     P = jnp.asarray(positions)
     if not jnp.issubdtype(P.dtype, jnp.floating):
@@ -218,7 +227,9 @@ def shade(
             light_model.ambient, dtype
         )
         colour = colour + scene_ambient[None, :]
-    if light_model.local_viewer:
+    if eye is not None:
+        E = jnp.asarray(eye).astype(dtype)
+    elif light_model.local_viewer:
         E = _normalize(-P)[0]
     else:
         E = jnp.asarray([[0.0, 0.0, 1.0]], dtype)

@@ -18,10 +18,16 @@ BLACK = (0.0, 0.0, 0.0)
 def make_scene(mesh, views, material, lights, light_model=LightModel(), shading="fragment"):
     """A minimal stand-in for a loaded Scene: what rendering reads."""
     return SimpleNamespace(
-        mesh=mesh, vertex_normals=np.asarray(mesh.vertex_normals), material=material,
-        lights=tuple(lights), light_model=light_model, shading=shading,
-        views=tuple(SimpleNamespace(view=v, projection=p, width=w, height=h)
-                    for v, p, w, h in views))
+        mesh=mesh,
+        vertex_normals=np.asarray(mesh.vertex_normals),
+        material=material,
+        lights=tuple(lights),
+        light_model=light_model,
+        shading=shading,
+        views=tuple(
+            SimpleNamespace(view=v, projection=p, width=w, height=h) for v, p, w, h in views
+        ),
+    )
 
 
 def sphere_views(n=3, size=64):
@@ -60,8 +66,13 @@ def test_sphere_under_a_directional_light_matches_analytic_shading():
 
 
 def test_vertex_mode_converges_to_fragment_mode_as_the_mesh_is_refined():
-    light = Light(position=(1.0, 1.5, 2.0, 1.0), attenuation=(1.0, 0.1, 0.02),
-                  spot_direction=(-1.0, -1.5, -2.0), spot_cutoff=40.0, spot_exponent=4.0)
+    light = Light(
+        position=(1.0, 1.5, 2.0, 1.0),
+        attenuation=(1.0, 0.1, 0.02),
+        spot_direction=(-1.0, -1.5, -2.0),
+        spot_cutoff=40.0,
+        spot_exponent=4.0,
+    )
     material = Material(specular=(0.5, 0.5, 0.5), shininess=20.0)
     errors = []
     for level in (2, 3, 4, 5):
@@ -79,11 +90,12 @@ def test_each_view_moves_the_lights_to_its_eye_space():
     # A world-fixed light: the same surface point is equally lit from every view.
     mesh = trimesh.creation.icosphere(subdivisions=4)
     light = Light(position=(0.0, 3.0, 0.0, 1.0), specular=BLACK)
-    scene = make_scene(mesh, sphere_views(3, 64), Material(ambient=BLACK), [light],
-                       LightModel(ambient=BLACK))
-    data = prepare(scene, "fragment", np.float64)
+    scene = make_scene(
+        mesh, sphere_views(3, 64), Material(ambient=BLACK), [light], LightModel(ambient=BLACK)
+    )
     gbs = gbuffers(scene)
-    images = render(scene, dtype=np.float64, gbufs=gbs, data=data)
+    frames = prepare(scene, "fragment", np.float64, gbs)
+    images = render(scene, dtype=np.float64, gbufs=gbs, frames=frames)
     for gb, image in zip(gbs, images):
         P = gb.position_world
         n = gb.normal_world
@@ -98,19 +110,41 @@ needs_mesa = pytest.mark.skipif(not mesa_gl.available()[0], reason=mesa_gl.avail
 
 MESA_CASES = {
     "spot and point, local viewer": (
-        [Light(position=(1.5, 2.0, 2.5, 1.0), spot_direction=(-1.5, -2.0, -2.5),
-               spot_cutoff=25.0, spot_exponent=6.0, attenuation=(0.6, 0.15, 0.05),
-               diffuse=(1.0, 0.9, 0.7)),
-         Light(position=(-2.0, 0.5, 1.0, 1.0), diffuse=(0.2, 0.3, 0.8),
-               specular=(0.4, 0.4, 0.9), attenuation=(1.0, 0.0, 0.1), ambient=(0.05, 0, 0))],
-        LightModel(ambient=(0.1, 0.1, 0.1), local_viewer=True)),
+        [
+            Light(
+                position=(1.5, 2.0, 2.5, 1.0),
+                spot_direction=(-1.5, -2.0, -2.5),
+                spot_cutoff=25.0,
+                spot_exponent=6.0,
+                attenuation=(0.6, 0.15, 0.05),
+                diffuse=(1.0, 0.9, 0.7),
+            ),
+            Light(
+                position=(-2.0, 0.5, 1.0, 1.0),
+                diffuse=(0.2, 0.3, 0.8),
+                specular=(0.4, 0.4, 0.9),
+                attenuation=(1.0, 0.0, 0.1),
+                ambient=(0.05, 0, 0),
+            ),
+        ],
+        LightModel(ambient=(0.1, 0.1, 0.1), local_viewer=True),
+    ),
     "three lights, infinite viewer": (
-        [Light(position=(0.0, 1.0, 1.0, 0.0), diffuse=(0.5, 0.5, 0.5)),
-         Light(position=(2.0, -1.0, 2.0, 1.0), diffuse=(0.8, 0.2, 0.2),
-               attenuation=(0.5, 0.2, 0.0)),
-         Light(position=(0.0, 3.0, 0.0, 1.0), spot_direction=(0.0, -1.0, 0.0),
-               spot_cutoff=60.0, spot_exponent=0.0, diffuse=(0.2, 0.8, 0.2))],
-        LightModel()),
+        [
+            Light(position=(0.0, 1.0, 1.0, 0.0), diffuse=(0.5, 0.5, 0.5)),
+            Light(
+                position=(2.0, -1.0, 2.0, 1.0), diffuse=(0.8, 0.2, 0.2), attenuation=(0.5, 0.2, 0.0)
+            ),
+            Light(
+                position=(0.0, 3.0, 0.0, 1.0),
+                spot_direction=(0.0, -1.0, 0.0),
+                spot_cutoff=60.0,
+                spot_exponent=0.0,
+                diffuse=(0.2, 0.8, 0.2),
+            ),
+        ],
+        LightModel(),
+    ),
 }
 
 
@@ -122,23 +156,33 @@ def test_vertex_mode_matches_mesa(case, projection):
     mesh = trimesh.creation.icosphere(subdivisions=3)
     torus = trimesh.creation.torus(1.3, 0.3, major_sections=48, minor_sections=16)
     mesh = trimesh.util.concatenate([mesh, torus])
-    proj = (perspective(45.0, 4 / 3, 0.5, 12.0) if projection == "perspective"
-            else orthographic(-2.4, 2.4, -1.8, 1.8, 0.5, 12.0))
-    views = [(look_at(e, (0, 0, 0)), proj, 160, 120)
-             for e in [(0.0, 1.0, 4.0), (3.0, 2.0, -2.0)]]
-    material = Material(emission=(0.02, 0.0, 0.03), ambient=(0.3, 0.3, 0.3),
-                        diffuse=(0.7, 0.6, 0.5), specular=(0.6, 0.6, 0.6), shininess=24.0)
+    proj = (
+        perspective(45.0, 4 / 3, 0.5, 12.0)
+        if projection == "perspective"
+        else orthographic(-2.4, 2.4, -1.8, 1.8, 0.5, 12.0)
+    )
+    views = [(look_at(e, (0, 0, 0)), proj, 160, 120) for e in [(0.0, 1.0, 4.0), (3.0, 2.0, -2.0)]]
+    material = Material(
+        emission=(0.02, 0.0, 0.03),
+        ambient=(0.3, 0.3, 0.3),
+        diffuse=(0.7, 0.6, 0.5),
+        specular=(0.6, 0.6, 0.6),
+        shininess=24.0,
+    )
     scene = make_scene(mesh, views, material, lights, model, shading="vertex")
     gbs = gbuffers(scene)
     ours = render(scene, gbufs=gbs)
     for (view, p, w, h), image, gb in zip(views, ours, gbs):
-        gl = mesa_gl.render(mesh.vertices, scene.vertex_normals, mesh.faces, view, p, w, h,
-                            material, lights, model)
+        gl = mesa_gl.render(
+            mesh.vertices, scene.vertex_normals, mesh.faces, view, p, w, h, material, lights, model
+        )
         interior = scipy.ndimage.binary_erosion(gb.mask, iterations=2)
         assert interior.sum() > 2000
         diff = np.abs(image - gl)[interior]
         assert np.percentile(diff, 99) <= 4e-3 and diff.mean() <= 1e-3, (
-            np.percentile(diff, 99), diff.mean())
+            np.percentile(diff, 99),
+            diff.mean(),
+        )
         # 8-bit output: within one step on >= 99% of interior pixels.
         steps = np.abs(np.round(image * 255) - np.round(gl * 255))[interior]
         assert np.mean(np.all(steps <= 1, axis=1)) >= 0.99
