@@ -18,43 +18,56 @@ GAUGE_TOL = 1e-7
 
 @dataclasses.dataclass(frozen=True)
 class Degeneracy:
-    members: tuple[int, ...]  # parameter indices in the degenerate direction
-    held: int  # the one held fixed to remove it
+    members: tuple[int, ...]  # the parameters that only combinations of are determined
+    held: tuple[int, ...]  # those held fixed to remove the degenerate directions
 
 
 def _hold_priority(name: str) -> int:
     # Hold the light's colour first (the conventional gauge: light intensity), then the
-    # constant attenuation k0, the global ambient, and only then material values.
-    field = name.split(".")[-1]
-    if name.startswith("lights.") and field.split("[")[0] in ("diffuse", "specular", "ambient"):
+    # constant attenuation k0, the global ambient, the material's ambient, and only then
+    # other material values.
+    field = name.split(".")[-1].split("[")[0]
+    if name.startswith("lights.") and field in ("diffuse", "specular", "ambient"):
         return 0
     if "attenuation[0]" in name:
         return 1
     if name.startswith("light_model."):
         return 2
-    return 3
+    if name.startswith("material.ambient"):
+        return 3
+    return 4
+
+
+def _null_space(J, active, norms, tol):
+    Jn = J[:, active] / norms[active]
+    _, s, vt = np.linalg.svd(Jn, full_matrices=False)
+    return vt[s <= tol * s[0]]
 
 
 def find_gauges(J: np.ndarray, names: list[str], tol: float = GAUGE_TOL) -> list[Degeneracy]:
-    """Degenerate directions of J (m, n), one held parameter each, until none is left."""
-    active = list(range(J.shape[1]))
-    found = []
+    """The degenerate directions of J (m, n): parameters with no effect, then the null
+    space of the rest, with the parameters to hold (by `_hold_priority`) to remove it."""
     norms = np.linalg.norm(J, axis=0)
     scale = norms.max() if norms.size and norms.max() > 0 else 1.0
-    for i in list(active):
-        if norms[i] <= tol * scale:
-            found.append(Degeneracy((i,), i))
-            active.remove(i)
-    while len(active) > 1:
-        Jn = J[:, active] / norms[active]
-        _, s, vt = np.linalg.svd(Jn, full_matrices=False)
-        if s[-1] > tol * s[0]:
-            break
-        v = np.abs(vt[-1])
-        members = tuple(active[k] for k in np.flatnonzero(v > 0.1 * v.max()))
-        held = min(members, key=lambda i: (_hold_priority(names[i]), -v[active.index(i)]))
-        found.append(Degeneracy(members, held))
-        active.remove(held)
+    dead = tuple(i for i in range(J.shape[1]) if norms[i] <= tol * scale)
+    found = [Degeneracy(dead, dead)] if dead else []
+    active = [i for i in range(J.shape[1]) if i not in dead]
+    if len(active) < 2:
+        return found
+    null = _null_space(J, active, norms, tol)
+    if len(null) == 0:
+        return found
+    weight = np.linalg.norm(null, axis=0)
+    members = tuple(active[k] for k in np.flatnonzero(weight > 1e-3))
+    held = []
+    while len(null) and len(active) > 1:
+        weight = np.linalg.norm(null, axis=0)
+        candidates = [active[k] for k in np.flatnonzero(weight > 1e-3)]
+        pick = min(candidates, key=lambda i: (_hold_priority(names[i]), -weight[active.index(i)]))
+        held.append(pick)
+        active.remove(pick)
+        null = _null_space(J, active, norms, tol)
+    found.append(Degeneracy(members, tuple(held)))
     return found
 
 

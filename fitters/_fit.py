@@ -281,7 +281,7 @@ def fit(
     warnings: list[str] = []
     names = [p.name for p in params]
     gauges = find_gauges(J0, names)
-    held = {g.held for g in gauges}
+    held = {i for g in gauges for i in g.held}
     undetermined = {i for g in gauges for i in g.members}
     for g in gauges:
         warnings.append(_gauge_warning(g, names, scene, params))
@@ -362,24 +362,22 @@ def fit(
     values = np.array([_start(scene, p) for p in params])
     values[active] = _values(sub, u)
 
-    u = np.array([_u_exact(v, p) for v, p in zip(values, params)])
-    zero = np.zeros(len(params))
-    r = np.asarray(analysis.residuals(jnp.asarray(zero), (problem64, u, ones, 0.0)))
+    # The analysis is in the parameters' own units (not the transformed ones, whose
+    # derivative vanishes on a bound), in float64, on every covered pixel.
+    at = _ValueResiduals(scene, tuple(params))
+    v = jnp.asarray(values)
+    r = np.asarray(_value_residuals(at, v, problem64, jnp.asarray(0.0)))
     # The Jacobian at the narrowest smoothed edge: at GL's exact edge the cutoff's column
     # is zero, though the images do determine it (to about a pixel).
-    J = _jacobian(analysis, zero, (problem64, u, ones, smoothing0))[:, active]
+    J = np.asarray(_value_jacobian(at, v, problem64, jnp.asarray(smoothing0)))[:, active]
     # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
     for g in find_gauges(J, [names[i] for i in active]):
-        members = {active[i] for i in g.members}
-        undetermined |= members
-        g = Degeneracy(tuple(active[i] for i in g.members), active[g.held])
+        g = Degeneracy(tuple(active[i] for i in g.members), tuple(active[i] for i in g.held))
+        undetermined |= set(g.members)
         warnings.append(_gauge_warning(g, names, scene, params, held_now=False))
     cov, sigma2 = covariance(J, r, len(active))
-    dv = np.array(
-        [float(jax.grad(lambda x, p=p: to_value(x, p))(u[k])) for k, p in enumerate(params)]
-    )
     stderr = np.full(len(params), np.nan)
-    stderr[active] = np.sqrt(np.maximum(np.diag(cov), 0)) * np.abs(dv[active])
+    stderr[active] = np.sqrt(np.maximum(np.diag(cov), 0))
     # A cutoff is known no better than the plateau of its search (uniform: width / sqrt 12).
     stderr = np.maximum(stderr, resolution / math.sqrt(12))
     sd = np.sqrt(np.maximum(np.diag(cov), 0))
@@ -491,6 +489,27 @@ def _start(scene, p: Parameter) -> float:
     return float(v if p.index is None else v[p.index])
 
 
+class _ValueResiduals(eqx.Module):
+    """The (linear-loss) residuals as a function of the free parameters' values."""
+
+    scene: Scene = eqx.field(static=True)
+    params: tuple[Parameter, ...] = eqx.field(static=True)
+
+    def __call__(self, values, problem, smoothing):
+        m, ls, lm = records(self.scene, list(self.params), values)
+        return residuals(m, ls, lm, problem, spot_smoothing=smoothing)
+
+
+@eqx.filter_jit
+def _value_residuals(at, values, problem, smoothing):
+    return at(values, problem, smoothing)
+
+
+@eqx.filter_jit
+def _value_jacobian(at, values, problem, smoothing):
+    return jax.jacfwd(at)(values, problem, smoothing)
+
+
 @eqx.filter_jit
 def _jacobian_jit(objective, z, args):
     return jax.jacfwd(objective.residuals)(z, args)
@@ -502,13 +521,15 @@ def _jacobian(objective, z, args) -> np.ndarray:
 
 def _gauge_warning(g, names, scene, params, held_now=True) -> str:
     members = ", ".join(names[i] for i in g.members)
-    if len(g.members) == 1:
-        what = f"{members} has no effect on the images"
+    if len(g.members) == len(g.held):
+        what = f"{members}: no effect on the images"
     else:
-        what = f"{members}: the images determine only a combination of these"
-    if held_now:
-        return f"{what}; held {names[g.held]} at its scene value {_start(scene, params[g.held]):g}"
-    return f"{what} (at the solution); their values are not measured"
+        k = len(g.members) - len(g.held)
+        what = f"{members}: the images determine only {k} combination{'s' * (k > 1)} of these"
+    if not held_now:
+        return f"{what} (at the solution); their values are not measured"
+    held = ", ".join(f"{names[i]} = {_start(scene, params[i]):g}" for i in g.held)
+    return f"{what}; held at their scene values: {held}"
 
 
 def write_json(path, data) -> None:

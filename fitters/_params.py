@@ -134,9 +134,10 @@ def records(scene, params: list[Parameter], values):
 
 
 def all_groups(scene) -> list[str]:
-    """Every group `--free auto` considers: what the scene's lights actually use."""
-    groups = [f"material.{f}" for f in FREE_FIELDS["material"]]
+    """Every group `--free auto` considers: all colours, and what the lights use."""
+    groups = [f"material.{f}" for f in FREE_FIELDS["material"]] + ["light_model.ambient"]
     for i, light in enumerate(scene.lights):
+        groups += [f"lights.{i}.{f}" for f in ("ambient", "diffuse", "specular")]
         positional = float(np.asarray(light.position)[3]) != 0
         if positional:
             groups.append(f"lights.{i}.attenuation")

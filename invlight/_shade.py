@@ -50,15 +50,19 @@ def _normalize(v):
     usable direction and count as zero.
     """
     # |v| and v/|v| are exact for any positive scale m, so m carries no derivative.
-    m = jax.lax.stop_gradient(jnp.max(jnp.abs(v), axis=-1, keepdims=True))
+    a = jnp.abs(v)
+    m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(a[..., 0:1], a[..., 1:2]), a[..., 2:3]))
     nonzero = m > jnp.finfo(v.dtype).tiny
     u = v / jnp.where(nonzero, m, 1)
-    length = jnp.sqrt(jnp.where(nonzero, jnp.sum(u * u, axis=-1, keepdims=True), 1))
+    length = jnp.sqrt(jnp.where(nonzero, _dot(u, u), 1))
     return jnp.where(nonzero, u / length, 0), jnp.where(nonzero, m * length, 0)
 
 
 def _dot(a, b):
-    return jnp.sum(a * b, axis=-1, keepdims=True)
+    # Written out: XLA:CPU sends a size-3 `jnp.sum` to a slow reduction kernel that
+    # also splits the fusion; three adds fuse with their neighbours.
+    p = a * b
+    return p[..., 0:1] + p[..., 1:2] + p[..., 2:3]
 
 
 @jax.custom_jvp
