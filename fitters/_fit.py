@@ -203,7 +203,13 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost):
     state = _cast_floats(solver.init(objective, z0, args, options, f_struct, None, tags), z0.dtype)
     # A new state carries a new linearisation jaxpr, which jit compares by identity: reuse
     # the first one's static parts, so that later stages and fits hit the compiled step.
-    key = (solver, objective, jax.tree_util.tree_structure(args))
+    leaves, treedef = jax.tree_util.tree_flatten((z0, args))
+    key = (
+        solver,
+        objective,
+        treedef,
+        tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
+    )
     static = _STATIC.setdefault(key, eqx.filter(state, eqx.is_array, inverse=True))
     state = eqx.combine(eqx.filter(state, eqx.is_array), static)
 
@@ -228,7 +234,7 @@ def fit(
     solver: str = "lm",
     dtype: str = "float64",
     free=None,
-    max_steps: int = 200,
+    max_steps: int = 400,
     rtol: float | None = None,
     atol: float | None = None,
     mode: str | None = None,
@@ -338,7 +344,7 @@ def fit(
                     smooth,
                     everything,
                     width,
-                    min(60, max_steps - steps),
+                    min(25, max_steps - steps),
                     f"edge {width:g} deg  ",
                 )
             cutoffs = [k for k, p in enumerate(sub) if p.field == "spot_cutoff"]

@@ -1,0 +1,135 @@
+"""Fits: noise-free round trips, the spot cutoff, gauges, LDR censoring and calibrated
+uncertainty, on data_synth's presets at small sizes."""
+
+import math
+
+import equinox as eqx
+import numpy as np
+import pytest
+
+import data_synth
+import fitters
+from fitters._params import group_value
+from invlight import InvlightError
+
+
+def truth(s, name):
+    v = group_value(s.truth, name.split("[")[0])
+    return float(v if v.ndim == 0 else v[int(name.split("[")[1][:-1])])
+
+
+def rel_error(s, p):
+    t = truth(s, p["name"])
+    return abs(p["value"] - t) / max(abs(t), 1e-12)
+
+
+@pytest.fixture(scope="module")
+def spot():
+    return data_synth.make("spot_sphere", size=(40, 40), views=3, seed=2)
+
+
+@pytest.mark.parametrize("dtype, tol", [("float64", 1e-6), ("float32", 1e-3)])
+def test_noise_free_round_trip_recovers_every_parameter(spot, dtype, tol):
+    result = fitters.fit(spot.scene, list(spot.images), dtype=dtype)
+    assert result.converged, result.stats
+    assert result.warnings == []
+    for p in result.parameters:
+        assert p["identifiable"], p
+        if p["name"].endswith("spot_cutoff"):
+            # Known to the resolution of the images: the width of the search's plateau.
+            assert abs(p["value"] - truth(spot, p["name"])) <= math.sqrt(12) * p["stderr"] + 1e-9
+            assert p["stderr"] < 0.05
+        else:
+            assert rel_error(spot, p) <= tol, p
+    assert result.stats["rmse"] < (1e-8 if dtype == "float64" else 1e-5)
+    fit_json = result.to_json()
+    assert fit_json["format"] == "invlight.fit/1"
+    assert len(fit_json["parameters"]) == len(result.parameters)
+
+
+def test_cutoff_from_five_degrees_off_in_vertex_mode():
+    s = data_synth.make("spot_sphere", size=(40, 40), views=3, seed=3, shading="vertex")
+    true_cutoff = truth(s, "lights.0.spot_cutoff")
+    light = eqx.tree_at(lambda li: li.spot_cutoff, s.truth.lights[0], np.float64(true_cutoff + 5))
+    start = s.truth.replace(lights=(light,), material=s.scene.material,
+                            free=("material.diffuse", "lights.0.spot_cutoff"))
+    start = start.replace(material=eqx.tree_at(lambda m: m.diffuse, s.truth.material,
+                                               s.scene.material.diffuse))
+    result = fitters.fit(start, list(s.images))
+    assert result.converged
+    cut = next(p for p in result.parameters if p["name"] == "lights.0.spot_cutoff")
+    # In vertex mode the edge is sampled at the vertices: the plateau is wider.
+    assert abs(cut["value"] - true_cutoff) <= math.sqrt(12) * cut["stderr"] + 1e-9
+    assert abs(cut["value"] - true_cutoff) < 1.0
+    for p in result.parameters[:3]:
+        assert rel_error(s, p) < 1e-6
+
+
+def test_degenerate_scene_is_reported_and_gauge_held():
+    s = data_synth.make("degenerate", size=(32, 32), views=2, seed=1)
+    result = fitters.fit(s.scene, list(s.images))
+    by_name = {p["name"]: p for p in result.parameters}
+    assert by_name["material.shininess"]["identifiable"]
+    assert rel_error(s, by_name["material.shininess"]) < 1e-6
+    colour_and_k = [p for n, p in by_name.items() if n != "material.shininess"]
+    assert all(not p["identifiable"] and p["stderr"] is None for p in colour_and_k)
+    held = [p for p in colour_and_k if p["held"]]
+    assert len(held) == 1 and held[0]["value"] == held[0]["start"]
+    assert any("combination" in w and held[0]["name"] in w for w in result.warnings)
+    # The one combination the images do determine is recovered: diffuse / k0.
+    ratio = by_name["lights.0.diffuse[0]"]["value"] / by_name["lights.0.attenuation[0]"]["value"]
+    true_ratio = truth(s, "lights.0.diffuse[0]") / truth(s, "lights.0.attenuation[0]")
+    assert ratio == pytest.approx(true_ratio, rel=1e-6)
+
+
+def test_saturated_ldr_pixels_are_censored():
+    # Clamped scene with saturated highlights, written to 8-bit PNG: pixels at 1.0 only
+    # say "at least this bright".  Fitting them as equalities would pull specular down.
+    s = data_synth.make("extremes", size=(40, 40), views=3, seed=1, format="png")
+    assert sum(np.mean(np.any(im >= 1.0, axis=2)) for im in s.images) > 0.01
+    result = fitters.fit(s.scene, list(s.images))
+    assert result.converged
+    for p in result.parameters:
+        if not p["name"].endswith("spot_cutoff"):
+            assert rel_error(s, p) < 0.01, p  # 8-bit quantisation limits the accuracy
+
+
+def test_uncertainty_is_calibrated_over_seeds():
+    # 20 noisy draws of the same scene: the truth lies within 2 standard errors in about
+    # 95% of (seed, parameter) cases.  Bounds from a binomial(200, 0.95) with slack for
+    # correlation between parameters of one seed.
+    s = data_synth.make("directional_emissive", size=(32, 32), views=2, seed=4)
+    rng = np.random.default_rng(0)
+    sigma = 0.01
+    inside = []
+    for _ in range(20):
+        noisy = [im + rng.normal(0, sigma, im.shape).astype(np.float32) for im in s.images]
+        result = fitters.fit(s.scene, noisy, max_steps=100)
+        for p in result.parameters:
+            inside.append(abs(p["value"] - truth(s, p["name"])) <= 2 * p["stderr"])
+        assert result.stats["reduced_chi2"] == pytest.approx(sigma**2, rel=0.1)
+    assert 0.85 <= np.mean(inside) <= 1.0, np.mean(inside)
+
+
+def test_free_auto_reports_what_it_cannot_determine():
+    s = data_synth.make("directional_emissive", size=(32, 32), views=2, seed=1)
+    scene = s.scene.replace(lights=s.truth.lights)  # known lights: the materials are fittable
+    result = fitters.fit(scene, list(s.images), free="auto")
+    names = {p["name"]: p for p in result.parameters}
+    assert "material.diffuse[0]" in names and "lights.0.diffuse[0]" in names
+    for p in result.parameters:
+        if p["identifiable"]:
+            assert abs(p["value"] - truth(s, p["name"])) <= 1e-6 * max(1, abs(truth(s, p["name"])))
+    # Emission and material ambient x global ambient are both constant terms.
+    assert not names["material.emission[0]"]["identifiable"]
+    assert not names["material.ambient[0]"]["identifiable"]
+    assert result.warnings
+
+
+def test_bad_options_raise_clear_errors(spot):
+    with pytest.raises(InvlightError, match="solver"):
+        fitters.fit(spot.scene, list(spot.images), solver="newton")
+    with pytest.raises(InvlightError, match="material.colour"):
+        fitters.fit(spot.scene, list(spot.images), free=["material.colour"])
+    with pytest.raises(InvlightError, match="images"):
+        fitters.fit(spot.scene, list(spot.images)[:1])
