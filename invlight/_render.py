@@ -211,10 +211,12 @@ def render(scene, *, mode: str | None = None, dtype=jnp.float32, gbufs=None, fra
     """
     gbufs = gbuffers(scene) if gbufs is None else gbufs
     frames = prepare(scene, mode, dtype, gbufs) if frames is None else frames
+    colours = _colours(scene.material, tuple(scene.lights), scene.light_model, frames)
+    return [gb.scatter(np.asarray(c)) for gb, c in zip(gbufs, colours)]
 
-    @jax.jit
-    def colours(frames):
-        # The scene's parameters are closed over as constants: only what it uses is traced.
-        return shade_frames(scene.material, scene.lights, scene.light_model, frames)
 
-    return [gb.scatter(np.asarray(c)) for gb, c in zip(gbufs, colours(frames))]
+@eqx.filter_jit
+def _colours(material, lights, light_model, frames):
+    # The records are arguments (traced: the general path), so that rendering a scene
+    # again, or another scene of the same shapes, reuses the compiled function.
+    return shade_frames(material, lights, light_model, frames)
