@@ -6,3 +6,4 @@ from ._fit import FitResult as FitResult
 from ._fit import fit as fit
 from ._fit import write_json as write_json
 from ._report import write_report as write_report
+from ._select import select_terms as select_terms

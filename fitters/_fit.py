@@ -245,13 +245,16 @@ def fit(
     learning_rate: float = 0.02,
     progress: bool = False,
     gbufs=None,
+    hold=(),
 ) -> FitResult:
     """Fit the free parameters of `scene` (a Scene or a path to scene.json) to `images`
     (linear float (H, W, 3) arrays, one per view; read from the scene's files if None).
 
     `free` overrides the scene's free list; "auto" frees every parameter the images
     determine.  `solver` is one of SOLVERS; `dtype` "float32" or "float64" is the working
-    precision (the final analysis is always float64).  Bad input raises InvlightError.
+    precision (the final analysis is always float64).  `hold` names single scalars of the
+    free groups to keep at their scene values (e.g. "lights.0.attenuation[2]").  Bad input
+    raises InvlightError.
     """
     t_start = time.perf_counter()
     if not isinstance(scene, Scene):
@@ -273,7 +276,9 @@ def fit(
     groups = all_groups(scene) if auto else (scene.free if free is None else list(free))
     if not groups:
         raise InvlightError("free: no parameter is free; name some with --free or in scene.json")
-    params = expand(scene, groups)
+    params = [p for p in expand(scene, groups) if p.name not in set(hold)]
+    if not params:
+        raise InvlightError("free: every free parameter is held; nothing to fit")
     gbufs = gbuffers(scene) if gbufs is None else gbufs
     u_start = np.array([to_unconstrained(_start(scene, p), p) for p in params])
     spot = any(p.field == "spot_cutoff" for p in params)
@@ -419,6 +424,7 @@ def fit(
         "loss": loss,
         "subsample": subsample,
         "mode": mode or scene.shading,
+        "free": list(groups),
     }
     if status != "converged":
         warnings.append(f"the solver stopped before converging ({status}) after {steps} steps")

@@ -133,3 +133,25 @@ def test_bad_options_raise_clear_errors(spot):
         fitters.fit(spot.scene, list(spot.images), free=["material.colour"])
     with pytest.raises(InvlightError, match="images"):
         fitters.fit(spot.scene, list(spot.images)[:1])
+
+
+@pytest.mark.slow  # six fits; run by .ci/run's second step (pytest -m slow)
+def test_model_selection_finds_the_terms_the_images_need():
+    # A point light with k2 = 0 and no specular highlight in truth: BIC keeps k1 and the
+    # exponent-free model, and drops k2 and specular; on the full preset it keeps k2.
+    from invlight import render
+
+    s = data_synth.make("vertex_gl", size=(32, 32), views=2, seed=1, shading="fragment")
+    light = s.truth.lights[0]
+    k = np.array(light.attenuation, np.float64)
+    k[2] = 0.0
+    no_k2 = s.truth.replace(lights=(eqx.tree_at(lambda li: li.attenuation, light, k),
+                                    *s.truth.lights[1:]))
+    for truth_scene, k2_needed in [(s.truth, True), (no_k2, False)]:
+        images = render(truth_scene, dtype=np.float64)
+        start = s.scene.replace(free=("material.diffuse", "lights.0.attenuation"))
+        start = start.replace(material=eqx.tree_at(lambda m: m.diffuse, truth_scene.material,
+                                                   s.scene.material.diffuse))
+        rows = {r["term"]: r for r in fitters.select_terms(start, images)}
+        assert rows["k1"]["supported"]
+        assert rows["k2"]["supported"] == k2_needed, rows["k2"]

@@ -222,7 +222,8 @@ def test_jacobian_matches_finite_differences():
     material, lights, model = random_scene(rng, 3, True, clamp=False)
     P, n = random_points(rng, 20)
     f, x0 = _flat_function(P, n, material, lights, model)
-    fd = central_difference(lambda x: np.asarray(f(jnp.asarray(x))), x0, h=1e-6)
+    f_jit = jax.jit(f)
+    fd = central_difference(lambda x: np.asarray(f_jit(jnp.asarray(x))), x0, h=1e-6)
     np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x0)), fd, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x0)), fd, rtol=1e-5, atol=1e-6)
 

@@ -1,0 +1,84 @@
+"""Model selection: which terms of the lighting equation do the images support?
+
+Each candidate term present in the free set is removed in turn (set to its "absent"
+value and held), the reduced model is refitted, and the two fits are compared by the
+Bayesian information criterion, BIC = m ln(RSS/m) + k ln m.  A term is supported when
+removing it raises the BIC by more than 10 ("very strong" evidence on Kass and Raftery's
+scale).  Residuals below 1e-7 rms are taken as float precision, not signal: RSS is
+floored at m (1e-7)^2, so that noise-free fits of equally good models tie.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import numpy as np
+
+from ._fit import fit
+
+__all__ = ["TERMS", "select_terms"]
+
+# term -> (how to remove it from a scene, the free groups it removes)
+TERMS = {
+    "specular": ("material.specular", ("material.specular", "material.shininess")),
+    "spot_exponent": ("lights.{i}.spot_exponent", ("lights.{i}.spot_exponent",)),
+    "k1": ("lights.{i}.attenuation[1]", ()),
+    "k2": ("lights.{i}.attenuation[2]", ()),
+}
+RSS_FLOOR = 1e-7
+BIC_THRESHOLD = 10.0
+
+
+def _bic(stats) -> float:
+    m, k = stats["n_residuals"], stats["n_free"]
+    rss = max(stats["chi2"], m * RSS_FLOOR**2)
+    return m * math.log(rss / m) + k * math.log(m)
+
+
+def _without(scene, term: str, i: int):
+    """`scene` with `term` (of light i) set to its absent value."""
+    if term == "specular":
+        return scene.replace(
+            material=eqx.tree_at(lambda m: m.specular, scene.material, np.zeros(3))
+        )
+    light = scene.lights[i]
+    if term == "spot_exponent":
+        light = eqx.tree_at(lambda li: li.spot_exponent, light, np.float64(0.0))
+    else:
+        k = np.array(light.attenuation, np.float64)
+        k[1 if term == "k1" else 2] = 0.0
+        light = eqx.tree_at(lambda li: li.attenuation, light, k)
+    lights = list(scene.lights)
+    lights[i] = light
+    return scene.replace(lights=tuple(lights))
+
+
+def select_terms(scene, images, *, full=None, **options) -> list[dict]:
+    """Compare the scene's free model with each nested model that drops one term.
+
+    Returns one row per candidate: term, light (or None), delta_bic (reduced - full) and
+    supported.  `full` is an existing FitResult of the full model; `options` go to `fit`.
+    """
+    full = fit(scene, images, **options) if full is None else full
+    free = list(full.stats.get("free", scene.free))
+    bic_full = _bic(full.stats)
+    rows = []
+    candidates = [("specular", None)] if "material.specular" in free else []
+    for i in range(len(scene.lights)):
+        if f"lights.{i}.spot_exponent" in free:
+            candidates.append(("spot_exponent", i))
+        if f"lights.{i}.attenuation" in free:
+            candidates += [("k1", i), ("k2", i)]
+    for term, i in candidates:
+        # Start the reduced fit from the full fit, with the term removed.
+        reduced_scene = _without(full.scene, term, i or 0)
+        drop = {g.format(i=i) for g in TERMS[term][1]}
+        reduced_free = [g for g in free if g not in drop]
+        hold = [TERMS[term][0].format(i=i)] if term in ("k1", "k2") else []
+        reduced = fit(reduced_scene, images, free=reduced_free, hold=hold, **options)
+        delta = _bic(reduced.stats) - bic_full
+        rows.append(
+            {"term": term, "light": i, "delta_bic": delta, "supported": delta > BIC_THRESHOLD}
+        )
+    return rows
