@@ -54,6 +54,13 @@ def make_problem(
                 f"{view.image}: image is {image.shape[1::-1]} (WxH) with shape {image.shape}; "
                 f"the scene says {view.width}x{view.height} RGB"
             )
+        if len(gb.pixel) == 0:
+            # Its image says nothing about the lighting: a camera looking away from the mesh,
+            # or a view matrix given transposed or inverted, which the user should hear of.
+            raise InvlightError(
+                f"views[{i}] ({view.image}): no pixel of this view sees the mesh; is its "
+                "camera looking away, or its view matrix transposed or inverted?"
+            )
         obs = image.reshape(-1, 3)[gb.pixel]
         if not np.all(np.isfinite(obs)):
             raise InvlightError(f"{view.image}: non-finite pixel values on the mesh")

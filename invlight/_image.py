@@ -11,9 +11,14 @@ here for 16-bit PNG, which Pillow cannot write in colour and reads in colour as 
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import logging
 import os
 import secrets
 import struct
+import sys
+import tempfile
 import zlib
 from pathlib import Path
 
@@ -29,6 +34,10 @@ __all__ = ["IMAGE_EXTENSIONS", "linear_to_srgb", "read_image", "srgb_to_linear",
 IMAGE_EXTENSIONS = (".exr", ".png", ".tif", ".tiff")
 _ENCODINGS = ("linear", "srgb")
 _FORMAT_NAMES = {".exr": "EXR", ".png": "PNG", ".tif": "TIFF", ".tiff": "TIFF"}
+try:
+    _LIBC = ctypes.CDLL(None)  # the process's C library, for fflush
+except (OSError, TypeError):  # not on this platform
+    _LIBC = None
 
 
 class _Unusable(Exception):
@@ -88,10 +97,11 @@ def read_image(path, *, encoding: str = "linear", size: tuple[int, int] | None =
 def _read_exr(path: Path) -> np.ndarray:
     # separate_channels=True gives R, G and B as 2-D arrays for every file.  The default mode
     # presents them interleaved as one "RGB" array, but refuses files that mix half and float.
-    exr = OpenEXR.File(str(path), separate_channels=True)
-    # A truncated file does not raise: it opens with no parts (and OpenEXR prints a warning).
+    with _library_output() as log:
+        exr = OpenEXR.File(str(path), separate_channels=True)
+    # A truncated file does not raise: it opens with no parts (and OpenEXR prints why).
     if not exr.parts:
-        raise ValueError("no readable image part")
+        raise ValueError(_first_line(log, str(path)) or "no readable image part")
     header, channels = exr.header(), exr.channels()
     if not {"R", "G", "B"} <= channels.keys():
         raise _Unusable(f"has channels {sorted(channels)}, expected R, G and B (A is ignored)")
@@ -116,6 +126,67 @@ def _read_exr(path: Path) -> np.ndarray:
     return image
 
 
+@contextlib.contextmanager
+def _library_output():
+    """Catch what C and C++ libraries write to the process's stdout and stderr meanwhile.
+
+    OpenEXR reports a damaged file there (several lines, from its C core and C++ layer)
+    besides failing; read_image raises one clear error instead, so the lines are kept in
+    the yielded list of strings (filled on exit) rather than shown.  Other threads' output
+    to file descriptors 1 and 2 is caught too while this runs.
+    """
+    lines: list[str] = []
+    sys.stdout.flush()
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as log:
+        saved = []
+        try:
+            for fd in (1, 2):
+                saved.append((fd, os.dup(fd)))
+                os.dup2(log.fileno(), fd)
+        except OSError:  # no such descriptor (a daemon): nothing to catch there
+            pass
+        try:
+            yield lines
+        finally:
+            if _LIBC is not None:
+                _LIBC.fflush(None)  # C++ streams and C stdio buffer what they print
+            for fd, copy in saved:
+                os.dup2(copy, fd)
+                os.close(copy)
+            log.seek(0)
+            lines += log.read().decode("utf-8", "replace").splitlines()
+
+
+@contextlib.contextmanager
+def _quiet_logger(name: str):
+    """Keep a library's log records from reaching stderr meanwhile.
+
+    tifffile logs each damaged tag it meets as a warning (which Python shows on stderr
+    when logging is not configured) and reads on: the read then fails, and read_image
+    raises one clear error, or gives pixels that are checked like any others.  Handlers
+    attached to the logger itself still see the records.
+    """
+    logger = logging.getLogger(name)
+    propagate, logger.propagate = logger.propagate, False
+    handler = logging.NullHandler()  # a handler, so that logging's last resort stays quiet
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+
+
+def _first_line(lines: list[str], prefix: str) -> str:
+    """The first non-empty line, without a leading "<prefix>: " (the file's name)."""
+    for line in lines:
+        line = line.strip().removeprefix(f"{prefix}: ")
+        if line:
+            return line
+    return ""
+
+
 def _read_integer_image(path: Path, ext: str) -> np.ndarray:
     if ext == ".png":
         data = path.read_bytes()
@@ -128,7 +199,7 @@ def _read_integer_image(path: Path, ext: str) -> np.ndarray:
                 # convert() expands gray and palette images, drops alpha, and reads 1-bit ones.
                 pixels = np.asarray(png.convert("RGB"))
     else:
-        with tifffile.TiffFile(path) as tif:
+        with _quiet_logger("tifffile"), tifffile.TiffFile(path) as tif:
             page = tif.pages[0]
             pixels = page.asarray()
             if page.axes.startswith("S"):  # planar: one plane per sample

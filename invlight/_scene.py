@@ -44,6 +44,9 @@ __all__ = [
 FORMAT = "invlight.scene/1"
 SHADINGS = ("fragment", "vertex")
 MAX_IMAGE_SIDE = 16384  # larger than any camera; a bigger number is a typo or a unit mix-up
+# Farther from the origin than any mesh in any unit; beyond, squared distances overflow
+# float32 and, from about 1e154, float64 (ray casting squares coordinates too).
+MAX_COORDINATE = 1e15
 
 # Parameter groups a fit may free, by kind: `material.<field>`, `lights.<i>.<field>`,
 # `light_model.<field>`.
@@ -504,6 +507,13 @@ def _check_mesh(r: _Reader, name: str, mesh: trimesh.Trimesh) -> None:
     if bad.any():
         i = int(np.argmax(bad))
         r.fail(f"{name!r}: vertex {i} is not finite: {vertices[i].tolist()}")
+    far = np.abs(vertices).max(axis=1) > MAX_COORDINATE
+    if far.any():
+        i = int(np.argmax(far))
+        r.fail(
+            f"{name!r}: vertex {i} is {vertices[i].tolist()}; coordinates must lie within "
+            f"+-{MAX_COORDINATE:g}"
+        )
     # trimesh does not check face indices; an index past the end would fail much later.
     outside = faces[(faces < 0) | (faces >= len(vertices))]
     if outside.size:
@@ -555,6 +565,10 @@ def _unit_rows(normals, used) -> np.ndarray:
     finite: per-vertex shading evaluates every vertex, and one NaN would poison gradients.
     """
     normals = np.where(used[:, None], np.asarray(normals, dtype=np.float64), 0.0)
+    # Divided by its largest component first, a file's normal of 1e200 (finite, but its
+    # square is not) or of 1e-200 (whose square is 0) has a length, as (1, 0, 0) has.
+    largest = np.max(np.abs(normals), axis=1, keepdims=True)
+    normals = normals / np.where(largest > 0.0, largest, 1.0)
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     safe = np.where(length > 0.0, length, 1.0)
     return np.where(length > 0.0, normals / safe, np.array([0.0, 0.0, 1.0]))

@@ -10,7 +10,11 @@ traceback).
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from ._errors import InvlightError
@@ -31,6 +35,26 @@ def _size(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WxH, e.g. 128x96; got {text!r}") from None
     return w, h
+
+
+def _steps(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0; got {text!r}")
+    return n
+
+
+def _scale(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0; got {text!r}")
+    return x
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -61,17 +85,44 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--quality", choices=("fast", "balanced", "accurate"))
     f.add_argument("--dtype", choices=("float32", "float64"))
     f.add_argument("--free", nargs="+", help="parameter groups, or 'auto'")
-    f.add_argument("--max-steps", type=int, default=400)
+    f.add_argument("--max-steps", type=_steps, default=400)
     f.add_argument("--mode", choices=("fragment", "vertex"))
     f.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear")
-    f.add_argument("--loss-scale", type=float, default=0.05)
+    f.add_argument("--loss-scale", type=_scale, default=0.05)
     f.add_argument("--report", type=Path, help="write per-view PNGs and a cost plot here")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
+    # The progress bar even when stderr is not a terminal (for tests and log files).
+    f.add_argument("--progress", action="store_true", help=argparse.SUPPRESS)
 
     b = sub.add_parser("bench", help="the speed/accuracy benchmark")
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--quick", action="store_true")
     return p
+
+
+def _check_writable(path: Path, option: str, kind: str) -> None:
+    """Fail fast, before any work is done, when `path` cannot be written.
+
+    `kind` says what `path` is to be: a "file", a "folder" to write into, or "either".  It
+    need not exist yet; missing parents will be created, so what is checked is that the
+    nearest existing ancestor of what will be created is a folder we may write in.
+    """
+    where = f"{option} {str(path)!r}"
+    try:
+        path = path.absolute()
+        if kind == "folder" and path.exists() and not path.is_dir():
+            raise InvlightError(f"{where}: exists and is not a folder")
+        if kind == "file" and path.is_dir():
+            raise InvlightError(f"{where}: is a folder; name the file to write")
+        existing = path if path.is_dir() else path.parent
+        while not existing.exists():  # the root always exists
+            existing = existing.parent
+    except OSError as e:  # a name too long, a loop of links, ...
+        raise InvlightError(f"{where}: {e.strerror or e}") from None
+    if not existing.is_dir():
+        raise InvlightError(f"{where}: cannot be created, {str(existing)!r} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InvlightError(f"{where}: cannot write in {str(existing)!r} (permission denied)")
 
 
 def _synth(a) -> int:
@@ -82,6 +133,7 @@ def _synth(a) -> int:
         return 0
     if not a.preset or not a.out:
         raise InvlightError("synth: --preset and --out are required (or --list)")
+    _check_writable(a.out, "--out", "folder")
     s = data_synth.make(
         a.preset,
         seed=a.seed,
@@ -96,13 +148,22 @@ def _synth(a) -> int:
     return 0
 
 
+def _scene_file(path: Path) -> Path:
+    """SCENE.json, or an image set's folder holding one."""
+    try:
+        return path / "scene.json" if (path / "scene.json").is_file() else path
+    except OSError:  # e.g. a name too long: load_scene reports it
+        return path
+
+
 def _render(a) -> int:
     from ._gbuffer import gbuffer
     from ._image import write_image
     from ._render import render
     from ._scene import load_scene
 
-    scene = load_scene(a.scene)
+    _check_writable(a.out, "--out", "folder")
+    scene = load_scene(_scene_file(a.scene))
     gbufs = []
     for i, view in enumerate(scene.views):  # the slow part; show progress on big sets
         gbufs.append(
@@ -128,34 +189,109 @@ def _progress(what: str, done: int, total: int) -> None:
         sys.stderr.write(f"\r{what} {done}/{total}" + ("\n" if done == total else ""))
 
 
+class _CtrlC:
+    """Ctrl-C during a fit stops it within a second, with exit code 130.
+
+    The first Ctrl-C raises KeyboardInterrupt, as always: `fitters.fit` catches it in its
+    step loop and returns its best point so far, which is then written as a FIT.json marked
+    interrupted.  If the fit has not returned GRACE seconds after the signal (its final
+    analysis may still have to compile), or at a second Ctrl-C, the process exits at once,
+    having written nothing.  The clock starts when the signal arrives, not when Python gets
+    round to handling it (which waits for whatever C call is running, such as a compile):
+    the signal wakes a thread through `signal.set_wakeup_fd`.
+    """
+
+    GRACE = 0.8  # seconds
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._done = False
+        self._pipe = None
+
+    def __enter__(self):
+        engaged = (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        )
+        if engaged:  # else someone else handles Ctrl-C (or ignores it): leave it to them
+            self._pipe = os.pipe()
+            os.set_blocking(self._pipe[1], False)
+            self._old_fd = signal.set_wakeup_fd(self._pipe[1], warn_on_full_buffer=False)
+            threading.Thread(target=self._watch, args=(self._pipe[0],), daemon=True).start()
+        return self
+
+    def __exit__(self, *exc_info):
+        with self._lock:  # the fit has returned: nothing exits early now, FIT.json is whole
+            self._done = True
+        if self._pipe is not None:
+            signal.set_wakeup_fd(self._old_fd)
+            os.close(self._pipe[1])  # the watcher reads end-of-file, closes its end, returns
+
+    def _watch(self, fd: int) -> None:
+        interrupts = 0
+        try:
+            while byte := os.read(fd, 1):
+                if byte[0] != signal.SIGINT:
+                    continue
+                interrupts += 1
+                if interrupts > 1:
+                    self._leave()
+                timer = threading.Timer(self.GRACE, self._leave)
+                timer.daemon = True  # a normal exit does not wait for it
+                timer.start()
+        finally:
+            os.close(fd)
+
+    def _leave(self) -> None:
+        with self._lock:
+            if self._done:
+                return
+            try:  # os.write, not sys.stderr: the main thread may hold the stream's lock
+                os.write(2, b"\ninterrupted\n")
+            except OSError:
+                pass
+            os._exit(EXIT_INTERRUPTED)
+
+
 def _fit(a) -> int:
     import jax
 
     import fitters
 
-    from ._scene import load_images, load_scene
+    from ._scene import check_free, load_images, load_scene
 
+    # Every check that needs no computing comes first: a bad path fails in a second, not
+    # after the fit.
+    scene_path = _scene_file(a.scene)
+    _check_writable(a.out, "--out", "file")
+    if a.out.absolute() == scene_path.absolute():
+        raise InvlightError(f"--out {str(a.out)!r}: is the scene file itself")
+    if a.report:
+        _check_writable(a.report, "--report", "folder")
     jax.config.update("jax_enable_x64", True)
-    scene = load_scene(a.scene)
+    scene = load_scene(scene_path)
     images = load_images(scene)
     options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
     if a.dtype:
         options["dtype"] = a.dtype
     free = a.free
-    if free is not None and free == ["auto"]:
+    if free == ["auto"]:
         free = "auto"
-    result = fitters.fit(
-        scene,
-        images,
-        solver=a.solver,
-        free=free,
-        max_steps=a.max_steps,
-        mode=a.mode,
-        loss=a.loss,
-        loss_scale=a.loss_scale,
-        progress=not a.quiet and sys.stderr.isatty(),
-        **options,
-    )
+    elif free is not None:  # errors name the option, not the scene's `free`
+        free = list(check_free(free, len(scene.lights), "--free"))
+    with _CtrlC():
+        result = fitters.fit(
+            scene,
+            images,
+            solver=a.solver,
+            free=free,
+            max_steps=a.max_steps,
+            mode=a.mode,
+            loss=a.loss,
+            loss_scale=a.loss_scale,
+            progress=a.progress or (not a.quiet and sys.stderr.isatty()),
+            **options,
+        )
     fitters.write_json(a.out, result.to_json())
     if a.report:
         fitters.write_report(a.report, scene, images, result)
@@ -172,6 +308,7 @@ def _fit(a) -> int:
 
 
 def _bench(a) -> int:
+    _check_writable(a.out, "--out", "either")
     from fitters import bench
 
     bench.main(a.out, quick=a.quick)
