@@ -286,9 +286,13 @@ def fit(
 
     # The Jacobian at the start, in float64: column scales and the gauges.
     problem64 = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
-    analysis = _Objective(scene, tuple(params), "linear", loss_scale, spot, False)
-    ones = np.ones(len(params))
-    J0 = _jacobian(analysis, np.zeros(len(params)), (problem64, u_start, ones, SPOT_SCHEDULE[0]))
+    # (The analysis functions are compiled here, before the solve, so that an interrupted
+    # fit can still be analysed and written within a moment.)
+    at = _ValueResiduals(scene, tuple(params))
+    v_start = jnp.asarray(_values(params, u_start))
+    dv_du = np.array([float(jax.grad(to_value)(u_start[k], p)) for k, p in enumerate(params)])
+    J0 = np.asarray(_value_jacobian(at, v_start, problem64, jnp.asarray(SPOT_SCHEDULE[0]))) * dv_du
+    _value_residuals(at, v_start, problem64, jnp.asarray(0.0))
     warnings: list[str] = []
     names = [p.name for p in params]
     gauges = find_gauges(J0, names)
@@ -375,7 +379,6 @@ def fit(
 
     # The analysis is in the parameters' own units (not the transformed ones, whose
     # derivative vanishes on a bound), in float64, on every covered pixel.
-    at = _ValueResiduals(scene, tuple(params))
     v = jnp.asarray(values)
     r = np.asarray(_value_residuals(at, v, problem64, jnp.asarray(0.0)))
     # The Jacobian at the narrowest smoothed edge: at GL's exact edge the cutoff's column
@@ -520,15 +523,6 @@ def _value_residuals(at, values, problem, smoothing):
 @eqx.filter_jit
 def _value_jacobian(at, values, problem, smoothing):
     return jax.jacfwd(at)(values, problem, smoothing)
-
-
-@eqx.filter_jit
-def _jacobian_jit(objective, z, args):
-    return jax.jacfwd(objective.residuals)(z, args)
-
-
-def _jacobian(objective, z, args) -> np.ndarray:
-    return np.asarray(_jacobian_jit(objective, jnp.asarray(z), args))
 
 
 def _gauge_warning(g, names, scene, params, held_now=True) -> str:
