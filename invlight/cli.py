@@ -90,6 +90,11 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear")
     f.add_argument("--loss-scale", type=_scale, default=0.05)
     f.add_argument("--report", type=Path, help="write per-view PNGs and a cost plot here")
+    f.add_argument(
+        "--select",
+        action="store_true",
+        help="also compare nested models (without specular, spot exponent, k1, k2) by BIC",
+    )
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     # The progress bar even when stderr is not a terminal (for tests and log files).
     f.add_argument("--progress", action="store_true", help=argparse.SUPPRESS)
@@ -292,7 +297,21 @@ def _fit(a) -> int:
             progress=a.progress or (not a.quiet and sys.stderr.isatty()),
             **options,
         )
-    fitters.write_json(a.out, result.to_json())
+    out = result.to_json()
+    if a.select and result.converged:
+        with _CtrlC():
+            out["model_selection"] = fitters.select_terms(
+                scene,
+                images,
+                full=result,
+                solver=a.solver,
+                mode=a.mode,
+                loss=a.loss,
+                loss_scale=a.loss_scale,
+                max_steps=a.max_steps,
+                **options,
+            )
+    fitters.write_json(a.out, out)
     if a.report:
         fitters.write_report(a.report, scene, images, result)
     st = result.stats
