@@ -204,9 +204,31 @@ class _CompileEvents:
         return False
 
 
-def _measure(fn, repeats: int, budget_s: float):
+def _measure(fn, repeats: int, budget_s: float, warm: bool = True):
     """Warm up `fn` once, then time it `repeats` times (fewer, but at least once, once the
-    timed runs have used `budget_s`).  Returns (last result, timing dict)."""
+    timed runs have used `budget_s`).  Returns (last result, timing dict).  `warm=False`:
+    `fn` is compiled already (by an earlier call of the same shapes); no warm-up."""
+    if not warm:
+        out = None
+        times, peak, before = [], 0.0, math.inf
+        for _ in range(max(repeats, 1)):
+            with _Memory() as mem:
+                t0 = time.perf_counter()
+                out = fn()
+                times.append(time.perf_counter() - t0)
+            peak, before = max(peak, mem.peak), min(before, mem.before)
+            if sum(times) >= budget_s:
+                break
+        return out, dict(
+            seconds=statistics.median(times),
+            compile_seconds=0.0,
+            compile_event_seconds=0.0,
+            repeats=len(times),
+            times=[round(t, 4) for t in times],
+            peak_rss_mb=round(peak, 1),
+            rss_before_mb=round(before, 1),
+            peak_rss_first_mb=None,
+        )
     with _Memory() as mem0, _CompileEvents() as events:
         t0 = time.perf_counter()
         out = fn()
@@ -797,7 +819,16 @@ def _adam(objective, u0, args, rate, steps: int):
 
 
 def run_adam_peer(
-    case: Case, *, rate, steps, dtype="float64", repeats=3, budget_s=10.0, sweep="peer", tuned=False
+    case: Case,
+    *,
+    rate,
+    steps,
+    dtype="float64",
+    repeats=3,
+    budget_s=10.0,
+    sweep="peer",
+    tuned=False,
+    warm=True,
 ) -> dict:
     base = dict(
         sweep=sweep,
@@ -820,7 +851,7 @@ def run_adam_peer(
         def once():
             return np.asarray(_adam(objective, u0, args, r, steps))
 
-        path, timing = _measure(once, repeats, budget_s)
+        path, timing = _measure(once, repeats, budget_s, warm)
         values = _values(case, path[-1])
         error, worst = _param_error(case, values)
         # When along the path the target was first reached (the trajectory is exact).
@@ -849,21 +880,31 @@ def run_adam_peer(
 
 
 def _adam_sweep(case, rates, steps, repeats, budget_s, emit) -> None:
-    """The learning-rate sweep (one timed run each), then the tuned rate timed in full."""
-    rows = [
-        run_adam_peer(case, rate=r, steps=steps, repeats=1, budget_s=0.0, sweep="adam-lr")
-        for r in rates
-    ]
-    for r in rows:
-        emit(r)
-    ok = [r for r in rows if r["rmse"] is not None and math.isfinite(r["rmse"])]
-    if ok:
-        best = min(ok, key=lambda r: r["rmse"])["learning_rate"]
-        emit(
+    """The learning-rate sweep: one timed run per rate (one compile serves them all: the
+    rate is an argument), then the rate of lowest final cost timed `repeats` times."""
+    rows = []
+    for k, r in enumerate(rates):
+        rows.append(
             run_adam_peer(
-                case, rate=best, steps=steps, repeats=repeats, budget_s=budget_s, tuned=True
+                case, rate=r, steps=steps, repeats=1, budget_s=0.0, sweep="adam-lr", warm=k == 0
             )
         )
+        emit(rows[-1])
+    ok = [r for r in rows if r["rmse"] is not None and math.isfinite(r["rmse"])]
+    if ok:
+        best = min(ok, key=lambda r: r["rmse"])
+        row = run_adam_peer(
+            case,
+            rate=best["learning_rate"],
+            steps=steps,
+            repeats=repeats,
+            budget_s=budget_s,
+            tuned=True,
+            warm=False,
+        )
+        row["compile_seconds"] = rows[0]["compile_seconds"]
+        row["compile_event_seconds"] = rows[0]["compile_event_seconds"]
+        emit(row)
 
 
 # --- proposals: measured prototypes of faster defaults, not what invlight ships --------------
@@ -1052,7 +1093,7 @@ class Job:
     emits: bool = False
 
 
-QUICK_DEADLINE_S = 125.0  # quick mode: optional rows start only before this much wall time
+QUICK_DEADLINE_S = 120.0  # quick mode: optional rows start only before this much wall time
 QUICK_MAX_STEPS = 150  # quick mode: solver steps at most (recorded in each row)
 
 
@@ -1065,7 +1106,7 @@ def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
     v, s = ref["views"], ref["size"]
     fixed = cases.get(v, s, free="no-cutoff")
     full = cases.get(v, s, free="all")
-    reps, budget = (3, 1.5) if quick else (3, 30.0)
+    reps, budget = (3, 1.5) if quick else (3, 20.0)
     steps = QUICK_MAX_STEPS if quick else None
     plan: list[Job] = []
 
@@ -1073,6 +1114,10 @@ def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
         plan.append(Job(functools.partial(fn, *args, **kwargs), where, optional))
 
     inv = functools.partial(run_invlight, repeats=reps, budget_s=budget, max_steps=steps)
+
+    def adam_steps(solver):  # full mode: Adam's 400 default steps cost ~4 min a run
+        return dict(max_steps=200) if solver == "adam" and not quick else {}
+
     sci = functools.partial(run_scipy, repeats=reps, budget_s=budget)
     if kind == "tiny":
         add(inv, fixed, solver="bfgs", dtype="float64")
@@ -1081,6 +1126,7 @@ def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
         return plan, ref
 
     # The comparison: every solver in both dtypes, both scipy peers, Adam; one free set.
+    # (Quick mode: what a loaded machine may skip, to stay within its time, comes last.)
     for solver in ("lm", "bfgs"):
         for dtype in ("float64", "float32"):
             add(inv, fixed, solver=solver, dtype=dtype)
@@ -1090,23 +1136,26 @@ def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
         add(sci, fixed, jac="2-point", tol=tol, sweep="tolerance")
         add(sci, fixed, jac="jax", tol=tol, sweep="tolerance")
     for solver in ("dogleg", "gn", "adam"):
-        for dtype in ("float64", "float32"):
-            add(inv, fixed, solver=solver, dtype=dtype)
-    rates = ADAM_RATES[2:] if quick else ADAM_RATES
-    sweep = functools.partial(_adam_sweep, fixed, rates, 1000 if quick else 3000, reps, budget)
+        add(inv, fixed, solver=solver, dtype="float64", **adam_steps(solver))
+    rates = ADAM_RATES[2:]
+    sweep = functools.partial(_adam_sweep, fixed, rates, 600 if quick else 300, reps, budget)
     plan.append(Job(sweep, emits=True))
-    # The presets of `invlight fit --quality`.  Quick: on the no-cutoff set (balanced and
-    # accurate then reuse the compiled lm steps above); full: on the reference's own list too.
-    for case in (fixed,) if quick else (fixed, full):
+    # The presets of `invlight fit --quality`.  Quick: on the no-cutoff set, where balanced
+    # and accurate reuse the compiled lm steps above; full: on the reference's own list too.
+    for case in (fixed,):
         for name, q in fitters.QUALITIES.items():
+            q = dict(q)
             add(
                 inv,
                 case,
-                solver=q.get("solver", "lm"),
+                solver=q.pop("solver", "lm"),
                 quality=name,
                 sweep="quality",
-                **{k: val for k, val in q.items() if k != "solver"},
+                optional=quick and name == "fast",
+                **q,
             )
+    for solver in ("dogleg", "gn", "adam"):
+        add(inv, fixed, solver=solver, dtype="float32", optional=True, **adam_steps(solver))
     # Proposals: measured prototypes of a faster default, kept out of `rows`.
     add(run_proposal_fused, fixed, "float64", reps, budget, where="proposals", optional=True)
     for dtype in ("float64", "float32"):
@@ -1123,12 +1172,12 @@ def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
         )
     if quick:
         return plan, ref
-
     add(run_proposal_fused, fixed, "float32", reps, budget, where="proposals")
     add(run_proposal_cholesky, fixed, "float64", reps, budget, where="proposals")
-    # Full mode: the knob sweeps, with LM (the default) in both dtypes.
-    for dtype in ("float64", "float32"):
-        add(inv, full, solver="lm", dtype=dtype, sweep="free")
+    for frac in SUBSAMPLES[1:]:
+        add(run_proposal_fused, fixed, "float64", reps, budget, subsample=frac, where="proposals")
+    plan.append(Job(scaling, where="scaling"))
+    # Full mode, after the scaling study: the knob sweeps, with LM (the default).
     for frac in SUBSAMPLES[1:]:
         for dtype in ("float64", "float32"):
             add(inv, fixed, solver="lm", dtype=dtype, subsample=frac, sweep="subsample")
@@ -1146,9 +1195,11 @@ def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
         add(inv, noisy, solver="lm", dtype=dtype, sweep="noise")
     add(sci, noisy, jac="2-point", sweep="noise")
     add(sci, noisy, jac="jax", sweep="noise")
+    # The reference's own free list (cutoff annealed and searched): the presets, and noise.
+    for name, q in fitters.QUALITIES.items():
+        q = dict(q)
+        add(inv, full, solver=q.pop("solver", "lm"), quality=name, sweep="quality", **q)
     add(inv, cases.get(v, s, free="all", noise=NOISE), solver="lm", sweep="noise")
-    for frac in SUBSAMPLES[1:]:
-        add(run_proposal_fused, fixed, "float64", reps, budget, subsample=frac, where="proposals")
     return plan, ref
 
 
@@ -1600,11 +1651,12 @@ def run(out_dir, kind: str = "quick", *, seed: int = 0, log=sys.stderr) -> dict:
             if job.optional and kind == "quick" and late:
                 record.setdefault("skipped", []).append(_describe_job(job))
                 continue
+            if job.where == "scaling":
+                job.fn(out, record=record, log=log)
+                continue
             result = job.fn(emit=emit) if job.emits else job.fn()
             if result is not None:
                 emit(result, job.where)
-        if kind == "full":
-            scaling(out, record=record, log=log)
     record["wall_seconds"] = time.perf_counter() - t_start
     write_outputs(out, record)
     return record
