@@ -210,6 +210,10 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost):
         treedef,
         tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
     )
+    try:
+        hash(key)
+    except TypeError:  # a solver holding unhashable fields (GaussNewton's learning rate)
+        key = (id(solver),) + key[1:]
     static = _STATIC.setdefault(key, eqx.filter(state, eqx.is_array, inverse=True))
     state = eqx.combine(eqx.filter(state, eqx.is_array), static)
 

@@ -155,3 +155,12 @@ def test_model_selection_finds_the_terms_the_images_need():
         rows = {r["term"]: r for r in fitters.select_terms(start, images)}
         assert rows["k1"]["supported"]
         assert rows["k2"]["supported"] == k2_needed, rows["k2"]
+
+
+@pytest.mark.parametrize("solver", ["dogleg", "gn", "bfgs"])
+def test_every_least_squares_solver_recovers_a_simple_scene(solver):
+    s = data_synth.make("directional_emissive", size=(24, 24), views=2, seed=1)
+    result = fitters.fit(s.scene, list(s.images), solver=solver, max_steps=100)
+    assert result.converged, result.stats
+    for p in result.parameters:
+        assert rel_error(s, p) < 1e-5, p
