@@ -327,19 +327,19 @@ def fit(
 
     def run(solver_, objective, moving, width, limit, stage):
         """One solve from u over the entries `moving`; updates u."""
-        nonlocal steps
         best["cost"] = math.inf  # each stage has its own objective
 
         def on_cost(z, cost):
+            nonlocal steps
+            steps += 1  # counted here, so that an interrupted stage's steps count too
             history.append(cost)
             if cost < best["cost"]:
                 best.update(cost=cost, u=_moved(u, moving, d, z))
 
         args = (problem, cast(u), cast(d[list(moving)]), cast(width))
-        z, n, status_, result_ = _solve(
+        z, _, status_, result_ = _solve(
             solver_, objective, cast(np.zeros(len(moving))), args, limit, bar, stage, on_cost
         )
-        steps += n
         u[:] = _moved(u, moving, d, z)
         return status_, result_
 
