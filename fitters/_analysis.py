@@ -1,5 +1,10 @@
 """What the data determine: gauges (exactly degenerate directions), standard errors and
-correlations, all from the Jacobian of the residuals, in float64.
+correlations, all from the Gram matrix G = JᵀJ of the residuals' Jacobian, in float64.
+
+G is n x n however many pixels there are (an SVD of J itself, m x n, cost more than the
+whole solve).  The singular values of the column-normalised J are the square roots of
+the eigenvalues of the normalised G; rounding in G (about 1e-16 of its largest entry)
+puts an exact null direction's singular value near 1e-8, below GAUGE_TOL.
 
 A direction v of the column-normalised Jacobian with singular value below `tol` (relative
 to the largest) is a combination of parameters the images cannot separate: light colour x
@@ -38,23 +43,36 @@ def _hold_priority(name: str) -> int:
     return 4
 
 
-def _null_space(J, active, norms, tol):
-    Jn = J[:, active] / norms[active]
-    _, s, vt = np.linalg.svd(Jn, full_matrices=False)
+def column_norms(G: np.ndarray) -> np.ndarray:
+    """The norms of J's columns, from G = JᵀJ."""
+    return np.sqrt(np.maximum(np.diag(G), 0.0))
+
+
+def _singular(G, active, norms):
+    """Singular values (descending) and right singular vectors (rows) of J[:, active]
+    with unit columns, from G."""
+    a = np.asarray(active)
+    w, V = np.linalg.eigh(G[np.ix_(a, a)] / np.outer(norms[a], norms[a]))
+    return np.sqrt(np.maximum(w[::-1], 0.0)), V[:, ::-1].T
+
+
+def _null_space(G, active, norms, tol):
+    s, vt = _singular(G, active, norms)
     return vt[s <= tol * s[0]]
 
 
-def find_gauges(J: np.ndarray, names: list[str], tol: float = GAUGE_TOL) -> list[Degeneracy]:
-    """The degenerate directions of J (m, n): parameters with no effect, then the null
-    space of the rest, with the parameters to hold (by `_hold_priority`) to remove it."""
-    norms = np.linalg.norm(J, axis=0)
+def find_gauges(G: np.ndarray, names: list[str], tol: float = GAUGE_TOL) -> list[Degeneracy]:
+    """The degenerate directions of J, given G = JᵀJ (n, n): parameters with no effect,
+    then the null space of the rest, with the parameters to hold (by `_hold_priority`)
+    to remove it."""
+    norms = column_norms(G)
     scale = norms.max() if norms.size and norms.max() > 0 else 1.0
-    dead = tuple(i for i in range(J.shape[1]) if norms[i] <= tol * scale)
+    dead = tuple(i for i in range(G.shape[1]) if norms[i] <= tol * scale)
     found = [Degeneracy(dead, dead)] if dead else []
-    active = [i for i in range(J.shape[1]) if i not in dead]
+    active = [i for i in range(G.shape[1]) if i not in dead]
     if len(active) < 2:
         return found
-    null = _null_space(J, active, norms, tol)
+    null = _null_space(G, active, norms, tol)
     if len(null) == 0:
         return found
     weight = np.linalg.norm(null, axis=0)
@@ -66,22 +84,23 @@ def find_gauges(J: np.ndarray, names: list[str], tol: float = GAUGE_TOL) -> list
         pick = min(candidates, key=lambda i: (_hold_priority(names[i]), -weight[active.index(i)]))
         held.append(pick)
         active.remove(pick)
-        null = _null_space(J, active, norms, tol)
+        null = _null_space(G, active, norms, tol)
     found.append(Degeneracy(members, tuple(held)))
     return found
 
 
-def covariance(J: np.ndarray, r: np.ndarray, n_free: int) -> tuple[np.ndarray, float]:
-    """sigma^2 (J^T J)^-1 with sigma^2 = |r|^2 / (m - n), and sigma^2.
+def covariance(G: np.ndarray, rss: float, m: int) -> tuple[np.ndarray, float]:
+    """sigma^2 (JᵀJ)^-1 with sigma^2 = rss / (m - n), and sigma^2, for G = JᵀJ (n, n)
+    over m residuals whose squares sum to rss.
 
-    Computed through the SVD of the column-normalised J, so that badly scaled columns
-    cost no precision; directions with singular value below GAUGE_TOL are left out (a
+    Computed on the column-normalised problem, so that badly scaled columns cost no
+    precision; directions with singular value below GAUGE_TOL are left out (a
     pseudo-inverse), and the parameters in them are the ones `find_gauges` reports."""
-    m = J.shape[0]
-    sigma2 = float(r @ r) / max(m - n_free, 1)
-    norms = np.linalg.norm(J, axis=0)
+    n = G.shape[0]
+    sigma2 = float(rss) / max(m - n, 1)
+    norms = column_norms(G)
     norms = np.where(norms > 0, norms, 1.0)
-    _, s, vt = np.linalg.svd(J / norms, full_matrices=False)
+    s, vt = _singular(G, range(n), norms)
     keep = s > GAUGE_TOL * s[0]
     inv = np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0)
     cov = (vt.T * inv) @ vt / np.outer(norms, norms)

@@ -23,7 +23,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import optimistix as optx
 
 from invlight import InvlightError
@@ -31,21 +30,23 @@ from invlight._image import write_atomically
 from invlight._render import gbuffers
 from invlight._scene import Scene, load_images, load_scene, scene_to_dict
 
-from ._analysis import Degeneracy, covariance, find_gauges
+from ._analysis import Degeneracy, column_norms, covariance, find_gauges
 from ._params import (
     Parameter,
     all_groups,
+    dvalue_du,
     expand,
     group_value,
+    jacobian_blocks,
     records,
     to_unconstrained,
     to_value,
 )
 from ._problem import LOSSES, make_problem, residuals
+from ._solvers import SOLVERS, jacobian, make_solver
 
 __all__ = ["FitResult", "fit", "SOLVERS", "QUALITIES"]
 
-SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
 SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
 # Tolerances by working precision, and the user-facing speed/accuracy presets.
 QUALITIES = {
@@ -96,20 +97,6 @@ def _finite_json(x):
     return x
 
 
-def _make_solver(name: str, rtol: float, atol: float, learning_rate: float):
-    if name == "lm":
-        return optx.LevenbergMarquardt(rtol, atol)
-    if name == "dogleg":
-        return optx.Dogleg(rtol, atol)
-    if name == "gn":
-        return optx.GaussNewton(rtol, atol)
-    if name == "bfgs":
-        return optx.BFGS(rtol, atol)
-    if name == "adam":
-        return optx.OptaxMinimiser(optax.adam(learning_rate), rtol, atol)
-    raise InvlightError(f"solver: unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
-
-
 class _Objective(eqx.Module):
     """z -> residuals (or half their squared norm, for minimisers)."""
 
@@ -123,9 +110,22 @@ class _Objective(eqx.Module):
     # an argument, so held values (a searched cutoff) change without recompiling.
     moving: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
+    @property
+    def blocks(self):
+        """The blocks `HessianForm` differentiates z by (indices into z)."""
+        moving = range(len(self.params)) if self.moving is None else self.moving
+        return tuple(
+            tuple(j for j, k in enumerate(moving) if k in block)
+            for block in jacobian_blocks(self.params)
+            if any(k in block for k in moving)
+        )
+
     def values(self, z, u0, d):
-        u = u0 + d * z if self.moving is None else u0.at[jnp.array(self.moving)].add(d * z)
-        return jnp.stack([to_value(u[k], p) for k, p in enumerate(self.params)])
+        """The parameters' values, one scalar each, from z (an array or a sequence)."""
+        u = [u0[k] for k in range(len(self.params))]
+        for j, k in enumerate(range(len(self.params)) if self.moving is None else self.moving):
+            u[k] = u[k] + d[j] * z[j]
+        return [to_value(u[k], p) for k, p in enumerate(self.params)]
 
     def residuals(self, z, args):
         problem, u0, d, smoothing = args
@@ -181,6 +181,7 @@ class _Progress:
 
 
 _STATIC: dict = {}
+_F_STRUCT: dict = {}  # the residuals' shape, by the same key (tracing costs ~0.1 s)
 
 
 @eqx.filter_jit
@@ -194,13 +195,10 @@ def _step(solver, objective, z, state, args):
     return z, state, done, result, _cost(state)
 
 
-def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost):
-    """Run `solver` from z0 as a loop of jitted steps.  Returns (z, steps, status, result)."""
+def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost, step_times):
+    """Run `solver` from z0 as a loop of jitted steps, appending each step's seconds to
+    `step_times`.  Returns (z, steps, status, result)."""
     options, tags = {}, frozenset()
-    f_struct = jax.eval_shape(lambda: objective(z0, args)[0])
-    # optimistix makes some scalars of its state (the trust region's step size) in the
-    # default float type; with x64 on they would turn a float32 solve into a mixed one.
-    state = _cast_floats(solver.init(objective, z0, args, options, f_struct, None, tags), z0.dtype)
     # A new state carries a new linearisation jaxpr, which jit compares by identity: reuse
     # the first one's static parts, so that later stages and fits hit the compiled step.
     leaves, treedef = jax.tree_util.tree_flatten((z0, args))
@@ -214,17 +212,26 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost):
         hash(key)
     except TypeError:  # a solver holding unhashable fields (GaussNewton's learning rate)
         key = (id(solver),) + key[1:]
+    if key not in _F_STRUCT:
+        _F_STRUCT[key] = jax.eval_shape(lambda: objective(z0, args)[0])
+    state = solver.init(objective, z0, args, options, _F_STRUCT[key], None, tags)
+    # optimistix makes some scalars of its state (the trust region's step size) in the
+    # default float type; with x64 on they would turn a float32 solve into a mixed one.
+    state = _cast_floats(state, z0.dtype)
     static = _STATIC.setdefault(key, eqx.filter(state, eqx.is_array, inverse=True))
     state = eqx.combine(eqx.filter(state, eqx.is_array), static)
 
     z, steps, status, result = z0, 0, "max_steps", optx.RESULTS.successful
     while steps < max_steps:
+        t0 = time.perf_counter()
         z_new, state, done, result, cost = _step(solver, objective, z, state, args)
+        cost = float(cost)  # (waits for the step)
+        step_times.append(time.perf_counter() - t0)
         steps += 1
         size = float(jnp.max(jnp.abs(z_new - z)))
         z = z_new
-        on_cost(z, float(cost))
-        progress(stage, steps, float(cost), size)
+        on_cost(z, cost)
+        progress(stage, steps, cost, size)
         if bool(done):
             status = "converged" if result == optx.RESULTS.successful else "failed"
             break
@@ -245,7 +252,7 @@ def fit(
     weights=None,
     loss: str = "linear",
     loss_scale: float = 0.05,
-    subsample: float = 1.0,
+    subsample: float | tuple[float, ...] = 1.0,
     learning_rate: float = 0.02,
     progress: bool = False,
     gbufs=None,
@@ -269,8 +276,7 @@ def fit(
         raise InvlightError(f"dtype: must be float32 or float64; got {dtype!r}")
     if loss not in LOSSES:
         raise InvlightError(f"loss: must be one of {', '.join(LOSSES)}; got {loss!r}")
-    if not 0 < subsample <= 1:
-        raise InvlightError(f"subsample: must lie in (0, 1]; got {subsample}")
+    levels = _levels(subsample)
     if dtype == "float64" and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
     jdtype = jnp.float64 if dtype == "float64" else jnp.float32
@@ -294,12 +300,12 @@ def fit(
     # fit can still be analysed and written within a moment.)
     at = _ValueResiduals(scene, tuple(params))
     v_start = jnp.asarray(_values(params, u_start))
-    dv_du = np.array([float(jax.grad(to_value)(u_start[k], p)) for k, p in enumerate(params)])
-    J0 = np.asarray(_value_jacobian(at, v_start, problem64, jnp.asarray(SPOT_SCHEDULE[0]))) * dv_du
-    _value_residuals(at, v_start, problem64, jnp.asarray(0.0))
+    dv_du = np.array([dvalue_du(u_start[k], p) for k, p in enumerate(params)])
+    G0 = _value_gram(at, v_start, problem64, jnp.asarray(SPOT_SCHEDULE[0]))[0]
+    G0 = np.asarray(G0) * np.outer(dv_du, dv_du)  # in u
     warnings: list[str] = []
     names = [p.name for p in params]
-    gauges = find_gauges(J0, names)
+    gauges = find_gauges(G0, names)
     held = {i for g in gauges for i in g.held}
     undetermined = {i for g in gauges for i in g.members}
     for g in gauges:
@@ -307,15 +313,16 @@ def fit(
     active = [i for i in range(len(params)) if i not in held]
     if not active:
         raise InvlightError("free: the images determine none of the free parameters")
-    norms = np.linalg.norm(J0[:, active], axis=0)
+    norms = column_norms(G0)[active]
     d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
 
     sub = [params[i] for i in active]
-    problem = make_problem(
-        scene, images, gbufs, mode=mode, dtype=jdtype, weights=weights, subsample=subsample
-    )
+    problems = [
+        make_problem(scene, images, gbufs, mode=mode, dtype=jdtype, weights=weights, subsample=f)
+        for f in levels
+    ]
     scalar = solver in ("bfgs", "adam")
-    opt = _make_solver(solver, rtol, atol, learning_rate)
+    opt = make_solver(solver, rtol, atol, learning_rate)
     cast = lambda x: jnp.asarray(x, jdtype)  # noqa: E731
     history: list[float] = []
     best = {"cost": math.inf, "u": u_start[active]}
@@ -325,7 +332,9 @@ def fit(
     resolution = np.zeros(len(params))
     u = u_start[active].copy()
 
-    def run(solver_, objective, moving, width, limit, stage):
+    clock = {"solve": 0.0, "steps": []}
+
+    def run(solver_, objective, moving, width, limit, stage, problem):
         """One solve from u over the entries `moving`; updates u."""
         best["cost"] = math.inf  # each stage has its own objective
 
@@ -337,9 +346,21 @@ def fit(
                 best.update(cost=cost, u=_moved(u, moving, d, z))
 
         args = (problem, cast(u), cast(d[list(moving)]), cast(width))
-        z, _, status_, result_ = _solve(
-            solver_, objective, cast(np.zeros(len(moving))), args, limit, bar, stage, on_cost
-        )
+        t0 = time.perf_counter()
+        try:
+            z, _, status_, result_ = _solve(
+                solver_,
+                objective,
+                cast(np.zeros(len(moving))),
+                args,
+                limit,
+                bar,
+                stage,
+                on_cost,
+                clock["steps"],
+            )
+        finally:
+            clock["solve"] += time.perf_counter() - t0
         u[:] = _moved(u, moving, d, z)
         return status_, result_
 
@@ -349,30 +370,30 @@ def fit(
             # Anneal the cone's edge with loose tolerances: each stage only brings the next
             # one close.  Then GL's exact edge, where the cutoff's derivative is zero: a 1-D
             # search places each cutoff, and the rest is refitted with the cutoffs held.
-            coarse = _make_solver(solver, 1e-4, 1e-8, learning_rate)
+            coarse = make_solver(solver, 1e-4, 1e-8, learning_rate)
             smooth = _Objective(scene, tuple(sub), loss, loss_scale, True, scalar, everything)
             for width in SPOT_SCHEDULE[:-1]:
-                status, result = run(
-                    coarse,
-                    smooth,
-                    everything,
-                    width,
-                    min(25, max_steps - steps),
-                    f"edge {width:g} deg  ",
-                )
+                limit = min(25, max_steps - steps)
+                stage = f"edge {width:g} deg  "
+                status, result = run(coarse, smooth, everything, width, limit, stage, problems[0])
             cutoffs = [k for k, p in enumerate(sub) if p.field == "spot_cutoff"]
             rest = tuple(k for k in everything if k not in cutoffs)
             exact = _Objective(scene, tuple(sub), loss, loss_scale, True, scalar, rest)
             for _ in range(2):
                 for k in cutoffs:
                     u[k], resolution[active[k]] = _search_cutoff(
-                        exact, k, sub[k], u, d[list(rest)], problem, cast
+                        exact, k, sub[k], u, d[list(rest)], problems[-1], cast
                     )
                 if rest:
-                    status, result = run(opt, exact, rest, 0.0, max_steps - steps, "exact edge  ")
+                    limit, stage = max_steps - steps, "exact edge  "
+                    status, result = run(opt, exact, rest, 0.0, limit, stage, problems[-1])
         else:
             objective = _Objective(scene, tuple(sub), loss, loss_scale, False, scalar, everything)
-            status, result = run(opt, objective, everything, 0.0, max_steps, "")
+            for f, problem in zip(levels, problems):
+                stage = f"{f:.4g} of the pixels  " if len(levels) > 1 else ""
+                status, result = run(
+                    opt, objective, everything, 0.0, max_steps - steps, stage, problem
+                )
     except KeyboardInterrupt:
         status = "interrupted"
         u[:] = best["u"]
@@ -384,16 +405,17 @@ def fit(
     # The analysis is in the parameters' own units (not the transformed ones, whose
     # derivative vanishes on a bound), in float64, on every covered pixel.
     v = jnp.asarray(values)
-    r = np.asarray(_value_residuals(at, v, problem64, jnp.asarray(0.0)))
     # The Jacobian at the narrowest smoothed edge: at GL's exact edge the cutoff's column
-    # is zero, though the images do determine it (to about a pixel).
-    J = np.asarray(_value_jacobian(at, v, problem64, jnp.asarray(smoothing0)))[:, active]
+    # is zero, though the images do determine it (to about a pixel).  The residuals are
+    # GL's exact ones.
+    G, rss, m = _value_gram(at, v, problem64, jnp.asarray(smoothing0))
+    G, rss = np.asarray(G)[np.ix_(active, active)], float(rss)
     # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
-    for g in find_gauges(J, [names[i] for i in active]):
+    for g in find_gauges(G, [names[i] for i in active]):
         g = Degeneracy(tuple(active[i] for i in g.members), tuple(active[i] for i in g.held))
         undetermined |= set(g.members)
         warnings.append(_gauge_warning(g, names, scene, params, held_now=False))
-    cov, sigma2 = covariance(J, r, len(active))
+    cov, sigma2 = covariance(G, rss, m)
     stderr = np.full(len(params), np.nan)
     stderr[active] = np.sqrt(np.maximum(np.diag(cov), 0))
     # A cutoff is known no better than the plateau of its search (uniform: width / sqrt 12).
@@ -413,8 +435,7 @@ def fit(
         }
         for k, p in enumerate(params)
     ]
-    m, n = r.size, len(active)
-    rss = float(r @ r)
+    n = len(active)
     stats = {
         "status": status,
         "solver": solver,
@@ -429,7 +450,9 @@ def fit(
         "aic": m * math.log(max(rss, 1e-300) / m) + 2 * n,
         "bic": m * math.log(max(rss, 1e-300) / m) + n * math.log(m),
         "loss": loss,
-        "subsample": subsample,
+        "subsample": levels[0] if len(levels) == 1 else list(levels),
+        "solve_seconds": clock["solve"],
+        "step_seconds": float(np.median(clock["steps"])) if clock["steps"] else None,
         "mode": mode or scene.shading,
         "free": list(groups),
     }
@@ -438,6 +461,21 @@ def fit(
     corr_full = np.full((len(params), len(params)), np.nan)
     corr_full[np.ix_(active, active)] = corr
     return FitResult(fitted, table, stats, warnings, corr_full, result, history)
+
+
+def _levels(subsample) -> tuple[float, ...]:
+    """The pixel fractions the solve runs at, in turn: one, or a coarse-to-fine schedule."""
+    levels = (subsample,) if np.ndim(subsample) == 0 else tuple(subsample)
+    try:
+        levels = tuple(float(f) for f in levels)
+    except (TypeError, ValueError):
+        levels = ()
+    if not levels or not all(0 < f <= 1 for f in levels) or list(levels) != sorted(levels):
+        raise InvlightError(
+            f"subsample: must be a fraction in (0, 1] or an ascending list of them; "
+            f"got {subsample!r}"
+        )
+    return levels
 
 
 def _values(params, u) -> np.ndarray:
@@ -520,13 +558,11 @@ class _ValueResiduals(eqx.Module):
 
 
 @eqx.filter_jit
-def _value_residuals(at, values, problem, smoothing):
-    return at(values, problem, smoothing)
-
-
-@eqx.filter_jit
-def _value_jacobian(at, values, problem, smoothing):
-    return jax.jacfwd(at)(values, problem, smoothing)
+def _value_gram(at, values, problem, smoothing):
+    """(JᵀJ at `smoothing`, the exact edge's sum of squared residuals, their number)."""
+    _, J = jacobian(lambda v: at(v, problem, smoothing), values, jacobian_blocks(at.params))
+    r = at(values, problem, jnp.zeros_like(smoothing))
+    return J.T @ J, r @ r, r.size
 
 
 def _gauge_warning(g, names, scene, params, held_now=True) -> str:

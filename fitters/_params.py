@@ -15,6 +15,7 @@ import dataclasses
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -86,12 +87,26 @@ def expand(scene, groups) -> list[Parameter]:
     return out
 
 
+COLOUR_FIELDS = ("ambient", "diffuse", "specular", "emission")
+
+
 def to_value(u, p: Parameter):
+    """The parameter's value at unconstrained u (NumPy in, NumPy out; JAX in, JAX out)."""
+    xp = jnp if isinstance(u, jax.Array) else np
     if p.lo == -math.inf:
         return u
     if p.hi == math.inf:
-        return p.lo + (jnp.sqrt(u * u + 1) - 1)
-    return p.lo + (p.hi - p.lo) * (1 + jnp.sin(u)) / 2
+        return p.lo + (xp.sqrt(u * u + 1) - 1)
+    return p.lo + (p.hi - p.lo) * (1 + xp.sin(u)) / 2
+
+
+def dvalue_du(u: float, p: Parameter) -> float:
+    """d to_value / du at u."""
+    if p.lo == -math.inf:
+        return 1.0
+    if p.hi == math.inf:
+        return u / math.sqrt(u * u + 1)
+    return (p.hi - p.lo) * math.cos(u) / 2
 
 
 def to_unconstrained(v: float, p: Parameter) -> float:
@@ -108,14 +123,16 @@ def to_unconstrained(v: float, p: Parameter) -> float:
 
 
 def records(scene, params: list[Parameter], values):
-    """(material, lights, light_model) with the free scalars set to `values` (traced or
-    not); every other value stays the scene's own, concrete, so shading still specialises."""
+    """(material, lights, light_model) with the free scalars set to `values` (an array or
+    a sequence of scalars, traced or not); every other value stays the scene's own,
+    concrete, so shading still specialises."""
     material, lights, model = scene.material, list(scene.lights), scene.light_model
+    dtype = values.dtype if hasattr(values, "dtype") else jnp.result_type(*values)
     by_group: dict[str, list[tuple[int | None, object]]] = {}
     for k, p in enumerate(params):
         by_group.setdefault(p.group, []).append((p.index, values[k]))
     for group, entries in by_group.items():
-        base = jnp.asarray(group_value(scene, group), values.dtype)
+        base = jnp.asarray(group_value(scene, group), dtype)
         if entries[0][0] is None:
             new = entries[0][1]
         else:
@@ -131,6 +148,15 @@ def records(scene, params: list[Parameter], values):
             i = int(group.split(".")[1])
             lights[i] = eqx.tree_at(lambda r: getattr(r, field), lights[i], new)
     return material, lights, model
+
+
+def jacobian_blocks(params) -> tuple[tuple[int, ...], ...]:
+    """The parameters' indices split into colours, which enter the shading only at its
+    last products, and the rest (shininess, attenuation, the spot): differentiated
+    separately, a colour's tangent never passes through the lighting terms."""
+    colour = tuple(k for k, p in enumerate(params) if p.field in COLOUR_FIELDS)
+    rest = tuple(k for k in range(len(params)) if k not in colour)
+    return tuple(b for b in (colour, rest) if b)
 
 
 def all_groups(scene) -> list[str]:

@@ -1,0 +1,199 @@
+"""The solvers `fit` offers, by name.
+
+Levenberg-Marquardt, Dogleg and Gauss-Newton are optimistix's own descents and searches
+(`DampedNewtonDescent` or `DoglegDescent` or `NewtonDescent`, with `ClassicalTrustRegion`
+or a unit `LearningRate`), exactly as optimistix composes them, driven through the
+Hessian form of the least-squares problem: the Gauss-Newton Hessian JᵀJ (n x n), the
+gradient Jᵀr and the cost are formed once per accepted point, from one forward-mode pass
+that yields the residuals and the Jacobian together.  Each step then costs one Jacobian
+at an accepted point, or one forward evaluation at a rejected one, and a Cholesky
+factorisation of an n x n matrix; optimistix's own least-squares form instead factorises
+the augmented (m + n) x n Jacobian by QR at every step, which at image sizes (m in the
+millions) costs more than the Jacobian itself.
+
+The price is the normal equations' squared condition number: the fit scales the columns
+of J to unit norm first, which is what makes it harmless here.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optax
+import optimistix as optx
+from optimistix._misc import cauchy_termination, filter_cond
+
+from invlight import InvlightError
+
+__all__ = ["SOLVERS", "HessianForm", "make_solver"]
+
+SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
+
+
+@functools.cache  # one object per configuration: the compiled steps are keyed by it
+def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2):
+    """The solver `name` (one of SOLVERS) with the given tolerances."""
+    if name == "lm":
+        return HessianForm(
+            rtol,
+            atol,
+            optx.DampedNewtonDescent(lx.Cholesky()),
+            optx.ClassicalTrustRegion(),
+            initial_step_size=100,
+        )
+    if name == "dogleg":
+        return HessianForm(
+            rtol, atol, optx.DoglegDescent(lx.Cholesky()), optx.ClassicalTrustRegion()
+        )
+    if name == "gn":
+        return HessianForm(
+            rtol, atol, optx.NewtonDescent(linear_solver=lx.Cholesky()), optx.LearningRate(1.0)
+        )
+    if name == "bfgs":
+        return optx.BFGS(rtol, atol)
+    if name == "adam":
+        return optx.OptaxMinimiser(optax.adam(learning_rate), rtol, atol)
+    raise InvlightError(f"solver: unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
+
+
+def jacobian(f, y, blocks=None):
+    """(f(y), J) for f of a flat vector y, or, with `blocks` (tuples of indices covering
+    y), of the sequence of y's scalars: each block is differentiated on its own with the
+    other entries constant, so tangents are formed only where the block reaches."""
+    if blocks is None:
+        J, r = jax.jacfwd(lambda y_: (f(y_),) * 2, has_aux=True)(y)
+        return r, J
+    n = y.shape[0]
+    columns = [None] * n
+    for block in blocks:
+
+        def f_block(yb, block=block):
+            ys = [y[k] for k in range(n)]
+            for j, k in enumerate(block):
+                ys[k] = yb[j]
+            return f(ys)
+
+        Jb = jax.jacfwd(f_block)(y[jnp.array(block)])
+        for j, k in enumerate(block):
+            columns[k] = Jb[:, j]
+    return f([y[k] for k in range(n)]), jnp.stack(columns, axis=1)
+
+
+def gauss_newton(fn, y, args):
+    """(cost, gradient Jᵀr, Gauss-Newton Hessian JᵀJ) of the residual function fn at y.
+    An `fn` with a `blocks` attribute is differentiated by blocks (see `jacobian`)."""
+    r, J = jacobian(lambda y_: fn(y_, args)[0], y, getattr(fn, "blocks", None))
+    return 0.5 * jnp.sum(r * r), J.T @ r, J.T @ J
+
+
+class _State(eqx.Module):
+    first_step: jax.Array
+    y_eval: jax.Array
+    search_state: eqx.Module
+    f_info: optx.FunctionInfo.EvalGradHessian
+    descent_state: eqx.Module
+    terminate: jax.Array
+    result: optx.RESULTS
+
+
+def _sized(search_state, size):
+    if size is None:
+        return search_state
+    return eqx.tree_at(
+        lambda s: s.step_size, search_state, jnp.asarray(size, jnp.result_type(float))
+    )
+
+
+def _info(f, grad, hessian):
+    operator = lx.MatrixLinearOperator(hessian, lx.positive_semidefinite_tag)
+    return optx.FunctionInfo.EvalGradHessian(f, grad, operator)
+
+
+class HessianForm(optx.AbstractLeastSquaresSolver):
+    """A least-squares solver from an optimistix descent and search, fed (f, Jᵀr, JᵀJ).
+
+    `fn(y, args)` returns (residuals, aux) as for any optimistix least-squares solver;
+    y is a flat vector.  The search judges a trial point by its cost alone, so the
+    Jacobian is computed only where a step is accepted.
+    """
+
+    rtol: float
+    atol: float
+    descent: optx.AbstractDescent
+    search: optx.AbstractSearch
+    norm: Callable = optx.max_norm
+    initial_step_size: float | None = None
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        n = y.shape[0]
+        f_info = _info(jnp.zeros((), y.dtype), jnp.zeros_like(y), jnp.zeros((n, n), y.dtype))
+        return _State(
+            first_step=jnp.array(True),
+            y_eval=y,
+            search_state=_sized(self.search.init(y, f_info), self.initial_step_size),
+            f_info=f_info,
+            descent_state=self.descent.init(y, f_info),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        r = fn(state.y_eval, args)[0]
+        f_eval = 0.5 * jnp.sum(r * r)
+        # The search reads only the trial's cost; the derivatives are the last accepted's.
+        trial = _info(f_eval, state.f_info.grad, state.f_info.hessian.matrix)
+        step_size, accept, search_result, search_state = self.search.step(
+            state.first_step, y, state.y_eval, state.f_info, trial, state.search_state
+        )
+
+        def accepted(descent_state):
+            f_info = _info(*gauss_newton(fn, state.y_eval, args))
+            descent_state = self.descent.query(state.y_eval, f_info, descent_state)
+            terminate = cauchy_termination(
+                self.rtol,
+                self.atol,
+                self.norm,
+                state.y_eval,
+                state.y_eval - y,
+                f_info.f,
+                f_info.f - state.f_info.f,
+            )
+            return state.y_eval, f_info, descent_state, terminate & ~state.first_step
+
+        def rejected(descent_state):
+            return y, state.f_info, descent_state, jnp.array(False)
+
+        y, f_info, descent_state, terminate = filter_cond(
+            accept, accepted, rejected, state.descent_state
+        )
+        y_descent, descent_result = self.descent.step(step_size, descent_state)
+        # Also stop when the model promises less than the tolerance from the next step (as
+        # MINPACK does): at the cost's rounding floor steps are only ever rejected, and
+        # would be until the damping grew without bound.
+        g, H = f_info.grad, f_info.hessian.matrix
+        predicted = -(g @ y_descent + 0.5 * y_descent @ (H @ y_descent))
+        terminate = terminate | (predicted <= self.atol + self.rtol * f_info.f)
+        result = optx.RESULTS.where(
+            search_result == optx.RESULTS.successful, descent_result, search_result
+        )
+        state = _State(
+            first_step=jnp.array(False),
+            y_eval=y + y_descent,
+            search_state=search_state,
+            f_info=f_info,
+            descent_state=descent_state,
+            terminate=terminate,
+            result=result,
+        )
+        return y, state, None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
