@@ -50,7 +50,7 @@ __all__ = ["FitResult", "fit", "SOLVERS", "QUALITIES"]
 SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
 # Tolerances by working precision, and the user-facing speed/accuracy presets.
 QUALITIES = {
-    "fast": dict(dtype="float32", rtol=1e-4, atol=1e-7, subsample=0.25),
+    "fast": dict(dtype="float32", rtol=1e-4, atol=1e-7, subsample=(0.0625, 0.25)),
     "balanced": dict(dtype="float32", rtol=1e-6, atol=1e-9, subsample=1.0),
     "accurate": dict(dtype="float64", rtol=1e-10, atol=1e-14, subsample=1.0),
 }
@@ -277,7 +277,7 @@ def fit(
     if loss not in LOSSES:
         raise InvlightError(f"loss: must be one of {', '.join(LOSSES)}; got {loss!r}")
     levels = _levels(subsample)
-    if dtype == "float64" and not jax.config.jax_enable_x64:
+    if not jax.config.jax_enable_x64:  # the analysis is float64 whatever the working dtype
         jax.config.update("jax_enable_x64", True)
     jdtype = jnp.float64 if dtype == "float64" else jnp.float32
     rtol = (1e-10 if dtype == "float64" else 1e-6) if rtol is None else rtol

@@ -57,6 +57,18 @@ def _scale(text: str) -> float:
     return x
 
 
+def _fractions(text: str) -> tuple[float, ...]:
+    try:
+        levels = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        levels = ()
+    if not levels or not all(0 < f <= 1 for f in levels) or list(levels) != sorted(levels):
+        raise argparse.ArgumentTypeError(
+            f"expected a fraction in (0, 1] or an ascending list, e.g. 0.0625,1; got {text!r}"
+        )
+    return levels
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="invlight", description=__doc__.split("\n")[0])
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -84,6 +96,12 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--solver", choices=("lm", "dogleg", "gn", "bfgs", "adam"), default="lm")
     f.add_argument("--quality", choices=("fast", "balanced", "accurate"))
     f.add_argument("--dtype", choices=("float32", "float64"))
+    f.add_argument(
+        "--subsample",
+        type=_fractions,
+        metavar="F[,F...]",
+        help="fit on this fraction of the covered pixels; a list is a coarse-to-fine schedule",
+    )
     f.add_argument("--free", nargs="+", help="parameter groups, or 'auto'")
     f.add_argument("--max-steps", type=_steps, default=400)
     f.add_argument("--mode", choices=("fragment", "vertex"))
@@ -279,6 +297,8 @@ def _fit(a) -> int:
     options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
     if a.dtype:
         options["dtype"] = a.dtype
+    if a.subsample:
+        options["subsample"] = a.subsample
     free = a.free
     if free == ["auto"]:
         free = "auto"
