@@ -32,6 +32,7 @@ from invlight._scene import Scene, load_images, load_scene, scene_to_dict
 
 from ._analysis import Degeneracy, column_norms, covariance, find_gauges
 from ._params import (
+    COLOUR_FIELDS,
     Parameter,
     all_groups,
     dvalue_du,
@@ -301,8 +302,8 @@ def fit(
     at = _ValueResiduals(scene, tuple(params))
     v_start = jnp.asarray(_values(params, u_start))
     dv_du = np.array([dvalue_du(u_start[k], p) for k, p in enumerate(params)])
-    G0 = _value_gram(at, v_start, problem64, jnp.asarray(SPOT_SCHEDULE[0]))[0]
-    G0 = np.asarray(G0) * np.outer(dv_du, dv_du)  # in u
+    Gv, gv, rss0, _ = _value_gram(at, v_start, problem64, jnp.asarray(SPOT_SCHEDULE[0]))
+    G0 = np.asarray(Gv) * np.outer(dv_du, dv_du)  # in u
     warnings: list[str] = []
     names = [p.name for p in params]
     gauges = find_gauges(G0, names)
@@ -313,6 +314,20 @@ def fit(
     active = [i for i in range(len(params)) if i not in held]
     if not active:
         raise InvlightError("free: the images determine none of the free parameters")
+    # The colours enter the shading linearly: with everything else at its start, one
+    # linear least-squares solve gives the best colours for it, so a start far off in
+    # colour costs nothing.  Kept only where it lowers the cost (clamping and censoring
+    # make the model only piecewise linear).
+    colours = [i for i in active if params[i].field in COLOUR_FIELDS]
+    if colours:
+        v_try = _best_colours(np.asarray(Gv), np.asarray(gv), np.asarray(v_start), colours, params)
+        Gv_try, _, rss_try, _ = _value_gram(
+            at, jnp.asarray(v_try), problem64, jnp.asarray(SPOT_SCHEDULE[0])
+        )
+        if float(rss_try) < float(rss0):
+            u_start[colours] = [to_unconstrained(v_try[i], params[i]) for i in colours]
+            dv_du = np.array([dvalue_du(u_start[k], p) for k, p in enumerate(params)])
+            G0 = np.asarray(Gv_try) * np.outer(dv_du, dv_du)
     norms = column_norms(G0)[active]
     d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
 
@@ -408,7 +423,7 @@ def fit(
     # The Jacobian at the narrowest smoothed edge: at GL's exact edge the cutoff's column
     # is zero, though the images do determine it (to about a pixel).  The residuals are
     # GL's exact ones.
-    G, rss, m = _value_gram(at, v, problem64, jnp.asarray(smoothing0))
+    G, _, rss, m = _value_gram(at, v, problem64, jnp.asarray(smoothing0))
     G, rss = np.asarray(G)[np.ix_(active, active)], float(rss)
     # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
     for g in find_gauges(G, [names[i] for i in active]):
@@ -559,10 +574,23 @@ class _ValueResiduals(eqx.Module):
 
 @eqx.filter_jit
 def _value_gram(at, values, problem, smoothing):
-    """(JᵀJ at `smoothing`, the exact edge's sum of squared residuals, their number)."""
-    _, J = jacobian(lambda v: at(v, problem, smoothing), values, jacobian_blocks(at.params))
+    """(JᵀJ and Jᵀr at `smoothing`, the exact edge's sum of squared residuals, their
+    number)."""
+    rs, J = jacobian(lambda v: at(v, problem, smoothing), values, jacobian_blocks(at.params))
     r = at(values, problem, jnp.zeros_like(smoothing))
-    return J.T @ J, r @ r, r.size
+    return J.T @ J, J.T @ rs, r @ r, r.size
+
+
+def _best_colours(G, g, v, colours, params) -> np.ndarray:
+    """v with the entries `colours` moved to the minimum of the linear model (G = JᵀJ,
+    g = Jᵀr at v, in values), within their bounds."""
+    c = np.asarray(colours)
+    scale = np.sqrt(np.maximum(np.diag(G)[c], 1e-300))
+    A = G[np.ix_(c, c)] / np.outer(scale, scale)
+    step = -(np.linalg.pinv(A, rcond=1e-10, hermitian=True) @ (g[c] / scale)) / scale
+    out = np.array(v, np.float64)
+    out[c] = [min(max(v[i] + s, params[i].lo), params[i].hi) for i, s in zip(c, step)]
+    return out
 
 
 def _gauge_warning(g, names, scene, params, held_now=True) -> str:
