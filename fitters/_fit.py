@@ -295,14 +295,20 @@ def fit(
     spot = any(p.field == "spot_cutoff" for p in params)
     smoothing0 = SPOT_SCHEDULE[-2] if spot else 0.0
 
-    # The Jacobian at the start, in float64: column scales and the gauges.
-    problem64 = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
-    # (The analysis functions are compiled here, before the solve, so that an interrupted
-    # fit can still be analysed and written within a moment.)
+    # The Jacobian at the start, in float64, on the first level's pixels: column scales,
+    # gauges and the colours' start.
     at = _ValueResiduals(scene, tuple(params))
     v_start = jnp.asarray(_values(params, u_start))
     dv_du = np.array([dvalue_du(u_start[k], p) for k, p in enumerate(params)])
-    Gv, gv, rss0, _ = _value_gram(at, v_start, problem64, jnp.asarray(SPOT_SCHEDULE[0]))
+    problem64 = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
+    start64 = problem64
+    if levels[0] < 1:
+        start64 = make_problem(
+            scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights, subsample=levels[0]
+        )
+        # Compiled now, so that an interrupted fit can be analysed within a moment.
+        _value_gram.lower(at, v_start, problem64, jnp.asarray(0.0)).compile()
+    Gv, gv, rss0, _ = _value_gram(at, v_start, start64, jnp.asarray(SPOT_SCHEDULE[0]))
     G0 = np.asarray(Gv) * np.outer(dv_du, dv_du)  # in u
     warnings: list[str] = []
     names = [p.name for p in params]
@@ -321,13 +327,12 @@ def fit(
     colours = [i for i in active if params[i].field in COLOUR_FIELDS]
     if colours:
         v_try = _best_colours(np.asarray(Gv), np.asarray(gv), np.asarray(v_start), colours, params)
-        Gv_try, _, rss_try, _ = _value_gram(
-            at, jnp.asarray(v_try), problem64, jnp.asarray(SPOT_SCHEDULE[0])
-        )
-        if float(rss_try) < float(rss0):
+        if float(_value_rss(at, jnp.asarray(v_try), start64)) < float(rss0):
             u_start[colours] = [to_unconstrained(v_try[i], params[i]) for i in colours]
+            # (The colours' columns do not depend on the colours; the others' scales are
+            # still close enough to condition the solve.)
             dv_du = np.array([dvalue_du(u_start[k], p) for k, p in enumerate(params)])
-            G0 = np.asarray(Gv_try) * np.outer(dv_du, dv_du)
+            G0 = np.asarray(Gv) * np.outer(dv_du, dv_du)
     norms = column_norms(G0)[active]
     d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
 
@@ -579,6 +584,12 @@ def _value_gram(at, values, problem, smoothing):
     rs, J = jacobian(lambda v: at(v, problem, smoothing), values, jacobian_blocks(at.params))
     r = at(values, problem, jnp.zeros_like(smoothing))
     return J.T @ J, J.T @ rs, r @ r, r.size
+
+
+@eqx.filter_jit
+def _value_rss(at, values, problem):
+    r = at(values, problem, None)
+    return r @ r
 
 
 def _best_colours(G, g, v, colours, params) -> np.ndarray:
