@@ -223,9 +223,12 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost, ste
     state = eqx.combine(eqx.filter(state, eqx.is_array), static)
 
     z, steps, status, result = z0, 0, "max_steps", optx.RESULTS.successful
+    # optax's Adam raises a float to its int32 step count, which strict promotion refuses.
+    promotion = "standard" if isinstance(solver, optx.OptaxMinimiser) else None
     while steps < max_steps:
         t0 = time.perf_counter()
-        z_new, state, done, result, cost = _step(solver, objective, z, state, args)
+        with jax.numpy_dtype_promotion(promotion or jax.config.jax_numpy_dtype_promotion):
+            z_new, state, done, result, cost = _step(solver, objective, z, state, args)
         cost = float(cost)  # (waits for the step)
         step_times.append(time.perf_counter() - t0)
         steps += 1

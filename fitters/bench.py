@@ -2,14 +2,14 @@
 
     invlight bench [--quick] --out DIR        (or: python benchmarks/fit_bench.py ...)
 
-writes DIR/results.json ({"machine", "reference", "headline", "rows", "proposals"}),
+writes DIR/results.json ({"machine", "reference", "headline", "rows"}),
 DIR/results.md (tables and the headline ratio) and DIR/tradeoff.png (seconds against
 parameter error, log-log, one series per method, the Pareto front marked).  The files
 are rewritten (atomically) after every row, so an interrupted run leaves valid output.
 
 The reference scene is data_synth's "spot_sphere" (a spotlight over a sphere on a ground
 plane; free: material ambient, diffuse, specular and shininess, the attenuation, cutoff
-and exponent: 15 scalars), 8 views at 256x256 (--quick: 4 views at 48x48).  Two free sets:
+and exponent: 15 scalars), 8 views at 256x256 (--quick: 8 views at 128x128).  Two free sets:
 
 - "all": the reference's own free list.  Only invlight fits it: the cutoff is a step
   (its derivative is zero almost everywhere), which invlight anneals and then searches.
@@ -31,7 +31,12 @@ the float64 residual over all covered pixels.  `peak_rss_mb` is the process's pe
 resident memory during a timed run (VmHWM after resetting it through
 /proc/self/clear_refs: the whole process, not the fit's increment; `rss_before_mb` is the
 level before the run).  `forward_seconds` is one jitted evaluation of the same residual
-(median), and `step_cost_in_forward_evals` the time per step in units of it.
+(median), and `step_cost_in_forward_evals` the time per step in units of it.  invlight
+rows take `solve_seconds` (time inside the solver loops), `step_seconds` (median jitted
+step) and `steps` from the fit's own `result.stats`, of the median-timed run; the
+benchmark only calls `fitters.fit`, and patches nothing.  `subsample` is a fraction of
+the covered pixels or, for a coarse-to-fine row, fitters' ascending schedule of them
+(shown as e.g. "0.0625,1").
 """
 
 from __future__ import annotations
@@ -58,13 +63,15 @@ __all__ = ["main", "run", "scaling"]
 
 TARGET = 1e-4  # the parameter error the headline compares at
 REFERENCE = dict(views=8, size=256)
-QUICK = dict(views=4, size=48)
+QUICK = dict(views=8, size=128)
 TINY = dict(views=1, size=32)
 INVLIGHT_SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
 TOLERANCES = (1e-4, 1e-6, 1e-8, 1e-10)
 SUBSAMPLES = (1.0, 0.25, 0.05)
+SCHEDULES = ((1 / 16, 1.0), (1 / 64, 1 / 8, 1.0))  # coarse to fine: fitters.fit(subsample=...)
 NOISE = "gaussian:0.01"
 ADAM_RATES = (1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
+NO_COMPILE_S = 0.005  # a warm-up with less JAX compile time than this compiled nothing
 
 KEYS = (
     "sweep",
@@ -78,7 +85,6 @@ KEYS = (
     "noise",
     "mode",
     "subsample",
-    "schedule",
     "rtol",
     "atol",
     "tol",
@@ -97,12 +103,14 @@ KEYS = (
     "compile_seconds",
     "compile_event_seconds",
     "repeats",
+    "warm_up_timed",
     "times",
     "steps",
     "jacobians",
     "seconds_per_step",
     "solve_seconds",
     "step_seconds",
+    "fit_seconds",
     "forward_seconds",
     "step_cost_in_forward_evals",
     "param_error",
@@ -122,7 +130,6 @@ KNOBS = (
     "noise",
     "mode",
     "subsample",
-    "schedule",
     "rtol",
     "atol",
     "tol",
@@ -206,56 +213,47 @@ class _CompileEvents:
 
 def _measure(fn, repeats: int, budget_s: float, warm: bool = True):
     """Warm up `fn` once, then time it `repeats` times (fewer, but at least once, once the
-    timed runs have used `budget_s`).  Returns (last result, timing dict).  `warm=False`:
-    `fn` is compiled already (by an earlier call of the same shapes); no warm-up."""
-    if not warm:
-        out = None
-        times, peak, before = [], 0.0, math.inf
-        for _ in range(max(repeats, 1)):
-            with _Memory() as mem:
-                t0 = time.perf_counter()
-                out = fn()
-                times.append(time.perf_counter() - t0)
-            peak, before = max(peak, mem.peak), min(before, mem.before)
-            if sum(times) >= budget_s:
-                break
-        return out, dict(
-            seconds=statistics.median(times),
-            compile_seconds=0.0,
-            compile_event_seconds=0.0,
-            repeats=len(times),
-            times=[round(t, 4) for t in times],
-            peak_rss_mb=round(peak, 1),
-            rss_before_mb=round(before, 1),
-            peak_rss_first_mb=None,
-        )
-    with _Memory() as mem0, _CompileEvents() as events:
-        t0 = time.perf_counter()
-        out = fn()
-        first = time.perf_counter() - t0
-    times, peak, before = [], 0.0, None
-    for _ in range(repeats):
-        with _Memory() as mem:
+    timed runs have used `budget_s`).  A warm-up in which JAX compiled nothing (an earlier
+    row compiled it all) is itself the first timed run.  `warm=False`: `fn` is compiled
+    already (by an earlier call of the same shapes); no warm-up.  Returns (the result of
+    the median-timed run, timing dict); with no timed run (repeats=0), the warm-up's."""
+    times, outs, peak, before = [], [], 0.0, math.inf
+    first = compiled = peak0 = None
+    if warm:
+        with _Memory() as mem, _CompileEvents() as events:
             t0 = time.perf_counter()
             out = fn()
+            first = time.perf_counter() - t0
+        compiled, peak0 = events.seconds, round(mem.peak, 1)
+        if compiled <= NO_COMPILE_S or not repeats:  # less JAX's compile time, if any
+            times, outs, peak, before = [max(first - compiled, 0.0)], [out], mem.peak, mem.before
+            if compiled <= NO_COMPILE_S:
+                times = [first]
+    wanted = max(repeats, 1) if times or not warm else repeats
+    while len(times) < wanted and not (times and sum(times) >= budget_s):
+        with _Memory() as mem:
+            t0 = time.perf_counter()
+            outs.append(fn())
             times.append(time.perf_counter() - t0)
-        peak = max(peak, mem.peak)
-        before = mem.before if before is None else min(before, mem.before)
-        if sum(times) >= budget_s:
-            break
-    single = not times
-    if single:  # no timed repeat: the warm-up, less JAX's own compile time, is the measure
-        times, peak, before = [max(first - events.seconds, 0.0)], mem0.peak, mem0.before
+        peak, before = max(peak, mem.peak), min(before, mem.before)
     median = statistics.median(times)
-    return out, dict(
+    middle = sorted(range(len(times)), key=times.__getitem__)[(len(times) - 1) // 2]
+    if not warm:
+        compile_s = 0.0
+    elif not repeats or compiled <= NO_COMPILE_S:  # the warm-up is the measure
+        compile_s = compiled
+    else:
+        compile_s = max(first - median, 0.0)
+    return outs[middle], dict(
         seconds=median,
-        compile_seconds=events.seconds if single else max(first - median, 0.0),
-        compile_event_seconds=events.seconds,
+        compile_seconds=compile_s,
+        compile_event_seconds=compiled or 0.0,
         repeats=len(times),
+        warm_up_timed=bool(warm and (not repeats or compiled <= NO_COMPILE_S)),
         times=[round(t, 4) for t in times],
         peak_rss_mb=round(peak, 1),
         rss_before_mb=round(before, 1),
-        peak_rss_first_mb=round(mem0.peak, 1),
+        peak_rss_first_mb=peak0,
     )
 
 
@@ -320,81 +318,13 @@ def _blas_threads(n: int):
             set_(k)
 
 
-# --- fitters' internals, and the work-arounds the benchmark needs -----------------------------
+# --- fitters' internals the peers share (read, never patched) ---------------------------
 
 
 def _internals():
     from fitters import _fit, _params, _problem
 
     return _fit, _params, _problem
-
-
-class _StaticKeys(dict):
-    """fitters._fit._STATIC, but tolerant of an unhashable solver: optimistix's GaussNewton
-    holds its LearningRate(1.0) as an array, and hashing the cache key fails
-    (`TypeError: unhashable type`).  Such a solver is keyed by its structure and values."""
-
-    @staticmethod
-    def _key(key):
-        try:
-            hash(key)
-            return key
-        except TypeError:
-            leaves, treedef = jax.tree_util.tree_flatten(key[0])
-            values = tuple(np.asarray(x).tolist() for x in leaves)
-            return (treedef, repr(values), *key[1:])
-
-    def setdefault(self, key, default=None):
-        return super().setdefault(self._key(key), default)
-
-    def __getitem__(self, key):
-        return super().__getitem__(self._key(key))
-
-    def __contains__(self, key):
-        return super().__contains__(self._key(key))
-
-
-_SOLVER_FACTORIES: dict = {}  # fitters' _make_solver (or a proposal's) -> its memoised self
-_STATIC_KEYS: list = []  # the one _StaticKeys that stands in for fitters._fit._STATIC
-
-
-@contextlib.contextmanager
-def _instrumented():
-    """Patch fitters._fit for the benchmark, and time its solver loops and steps.
-
-    - one solver object per (name, rtol, atol, learning rate): optax.adam(lr) builds new
-      closures on every call, so without this every Adam fit recompiles its step;
-    - _STATIC keyed as `_StaticKeys` does (else solver="gn" cannot run);
-    - the time spent in `_solve` (solver loops, with their init) and in each `_step`.
-    """
-    _fit, _, _ = _internals()
-    saved = (_fit._make_solver, _fit._solve, _fit._step, _fit._STATIC)
-    clock = {"solve": 0.0, "steps": []}
-    make_solver = _SOLVER_FACTORIES.setdefault(
-        saved[0], functools.lru_cache(maxsize=None)(saved[0])
-    )
-    if not _STATIC_KEYS or _STATIC_KEYS[0][0] is not saved[3]:
-        _STATIC_KEYS[:] = [(saved[3], _StaticKeys(saved[3]))]
-    static = _STATIC_KEYS[0][1]
-
-    def solve(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return saved[1](*args, **kwargs)
-        finally:
-            clock["solve"] += time.perf_counter() - t0
-
-    def step(*args, **kwargs):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(saved[2](*args, **kwargs))
-        clock["steps"].append(time.perf_counter() - t0)
-        return out
-
-    _fit._make_solver, _fit._solve, _fit._step, _fit._STATIC = make_solver, solve, step, static
-    try:
-        yield clock
-    finally:
-        _fit._make_solver, _fit._solve, _fit._step, _fit._STATIC = saved
 
 
 # --- cases ------------------------------------------------------------------------------------
@@ -605,9 +535,14 @@ def _values(case: Case, u) -> np.ndarray:
     return np.stack(cols, axis=-1)
 
 
-@functools.lru_cache(maxsize=64)
 def forward_seconds(case: Case, dtype: str = "float64", mode=None, subsample: float = 1.0):
     """One jitted evaluation of the residual (median), at the start point."""
+    mode = None if mode == case.scene.shading else mode  # (the same problem)
+    return _forward_seconds(case, dtype, mode, float(subsample))
+
+
+@functools.lru_cache(maxsize=64)
+def _forward_seconds(case: Case, dtype: str, mode, subsample: float) -> float:
     objective, args, start = _peer_problem(case, dtype, mode, subsample)
     u = jnp.asarray(start, args[1].dtype)
     return _median_time(lambda: _residuals(objective, u, args))
@@ -651,7 +586,6 @@ def run_invlight(
     rtol=None,
     atol=None,
     subsample=1.0,
-    schedule=None,
     quality=None,
     learning_rate=None,
     max_steps=None,
@@ -661,10 +595,13 @@ def run_invlight(
     note=None,
     **fit_options,
 ) -> dict:
-    """fitters.fit on `case`.  `schedule`, a tuple of subsample fractions, fits coarse to
-    fine (each fit starting where the last ended); `fit_options` go to fitters.fit."""
+    """fitters.fit on `case`.  `subsample`: a fraction of the covered pixels, or an
+    ascending tuple of them (fitters' coarse-to-fine schedule); `fit_options` go to
+    fitters.fit.  The row's solve_seconds, step_seconds and steps are the fit's own
+    (`result.stats`) from the median-timed run."""
     import fitters
 
+    subsample = tuple(subsample) if np.ndim(subsample) else float(subsample)
     base = dict(
         sweep=sweep,
         method=f"invlight-{solver}",
@@ -678,7 +615,6 @@ def run_invlight(
         quality=quality,
         learning_rate=learning_rate,
         max_steps=max_steps,
-        schedule=None if schedule is None else "->".join(f"{s:g}" for s in schedule),
         note=note,
         **fit_options,
         **case.describe,
@@ -688,45 +624,34 @@ def run_invlight(
     kwargs.update({k: v for k, v in given.items() if v is not None})
     if case.mode != case.scene.shading:
         kwargs["mode"] = case.mode
-    stages = tuple(schedule) if schedule else (subsample,)
-    starts: dict = {}  # one start scene per distinct start: fits compile per scene object
+    finest = subsample[-1] if isinstance(subsample, tuple) else subsample
 
-    def once(clock):
-        solve0, step0 = clock["solve"], len(clock["steps"])
-        scene, steps, results = case.scene, 0, []
-        for k, frac in enumerate(stages):
-            r = fitters.fit(scene, case.images, subsample=frac, **kwargs)
-            steps += r.stats["steps"]
-            results.append(r)
-            if k + 1 < len(stages):
-                key = (k, tuple(round(p["value"], 15) for p in r.parameters))
-                scene = starts.setdefault(key, r.scene)
-        return results[-1], steps, clock["solve"] - solve0, clock["steps"][step0:]
+    def once():
+        return fitters.fit(case.scene, case.images, subsample=subsample, **kwargs)
 
     try:
-        with _instrumented() as clock:
-            (last, steps, solve, step_times), timing = _measure(
-                lambda: once(clock), repeats, budget_s
-            )
-        values = [p["value"] for p in last.parameters]
+        result, timing = _measure(once, repeats, budget_s)
+        stats = result.stats
+        values = [p["value"] for p in result.parameters]
         error, worst = _param_error(case, values)
-        fwd = forward_seconds(case, dtype, case.mode, stages[-1])
+        fwd = forward_seconds(case, dtype, case.mode, finest)
+        steps, solve, step = stats["steps"], stats["solve_seconds"], stats["step_seconds"]
         per_step = solve / max(steps, 1)
-        if repeats == 0:  # one run: its first step compiled; time the others
-            step_times = step_times[1:] or step_times
-            per_step = statistics.median(step_times) if step_times else None
+        if timing["repeats"] == 1 and not repeats:  # one run, which compiled: the median step
+            per_step = step
         return _row(
             **base,
             **timing,
             steps=steps,
-            status=last.stats["status"],
+            status=stats["status"],
             param_error=error,
             worst_parameter=worst,
-            rmse=last.stats["rmse"],
-            n_residuals=last.stats.get("n_residuals"),
+            rmse=stats["rmse"],
+            n_residuals=stats.get("n_residuals"),
             solve_seconds=solve,
             seconds_per_step=per_step,
-            step_seconds=statistics.median(step_times) if step_times else None,
+            step_seconds=step,
+            fit_seconds=stats.get("seconds"),
             forward_seconds=fwd,
             step_cost_in_forward_evals=None if per_step is None else per_step / fwd,
         )
@@ -879,9 +804,10 @@ def run_adam_peer(
         return _failed(base, e)
 
 
-def _adam_sweep(case, rates, steps, repeats, budget_s, emit) -> None:
+def _adam_sweep(case, rates, steps, repeats, budget_s, emit, rerun=True) -> None:
     """The learning-rate sweep: one timed run per rate (one compile serves them all: the
-    rate is an argument), then the rate of lowest final cost timed `repeats` times."""
+    rate is an argument), then the rate of lowest final cost timed `repeats` times (with
+    rerun=False, its sweep row again, as the tuned peer)."""
     rows = []
     for k, r in enumerate(rates):
         rows.append(
@@ -893,6 +819,11 @@ def _adam_sweep(case, rates, steps, repeats, budget_s, emit) -> None:
     ok = [r for r in rows if r["rmse"] is not None and math.isfinite(r["rmse"])]
     if ok:
         best = min(ok, key=lambda r: r["rmse"])
+        if not rerun:
+            row = dict(best, sweep="peer", note="tuned learning rate (the sweep's run)")
+            row["knobs"] = dict(best["knobs"])
+            emit(row)
+            return
         row = run_adam_peer(
             case,
             rate=best["learning_rate"],
@@ -905,178 +836,6 @@ def _adam_sweep(case, rates, steps, repeats, budget_s, emit) -> None:
         row["compile_seconds"] = rows[0]["compile_seconds"]
         row["compile_event_seconds"] = rows[0]["compile_event_seconds"]
         emit(row)
-
-
-# --- proposals: measured prototypes of faster defaults, not what invlight ships --------------
-
-
-@contextlib.contextmanager
-def _lm_linear_solver(solver):
-    """fitters' "lm" with another lineax solver for its damped step."""
-    import optimistix as optx
-
-    _fit, _, _ = _internals()
-    saved = _fit._make_solver
-
-    def make(name, rtol, atol, learning_rate):
-        if name == "lm":
-            return optx.LevenbergMarquardt(rtol, atol, linear_solver=solver)
-        return saved(name, rtol, atol, learning_rate)
-
-    _fit._make_solver = make
-    try:
-        yield
-    finally:
-        _fit._make_solver = saved
-
-
-def run_proposal_cholesky(case: Case, dtype="float64", repeats=3, budget_s=10.0) -> dict:
-    import lineax as lx
-
-    with _lm_linear_solver(lx.Normal(lx.Cholesky())):
-        row = run_invlight(
-            case, solver="lm", dtype=dtype, repeats=repeats, budget_s=budget_s, sweep="proposal"
-        )
-    row["method"] = "proposal: invlight-lm, linear_solver=lx.Normal(lx.Cholesky())"
-    return row
-
-
-@eqx.filter_jit
-def _lm_normal(objective, u0, d, args, max_steps: int, rtol):
-    """A whole Levenberg-Marquardt solve in one compiled loop: J by jax.jacfwd (one
-    vectorised forward-mode pass), JᵀJ and Jᵀr formed directly, a Cholesky solve of the
-    n x n damped system with Marquardt's diagonal damping (Nielsen's update).  In z,
-    u = u0 + d z.  Stops when a step or the relative decrease of the cost is below rtol.
-    Returns (u, steps, Jacobians)."""
-    r_of = lambda z: objective.residuals(u0 + d * z, args)  # noqa: E731
-    n = u0.shape[0]
-    dt = u0.dtype
-
-    def normal(z):
-        r = r_of(z)
-        J = jax.jacfwd(r_of)(z)
-        return r @ r, J.T @ J, J.T @ r
-
-    def cond(c):
-        return (c["k"] < max_steps) & ~c["done"]
-
-    def body(c):
-        z, cost, A, g, lam = c["z"], c["cost"], c["A"], c["g"], c["lam"]
-        D = jnp.diag(jnp.maximum(jnp.diag(A), jnp.finfo(dt).tiny))
-        step = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A + lam * D), g)
-        z_new = z + step
-        r_new = r_of(z_new)
-        cost_new = r_new @ r_new
-        predicted = -2 * (step @ g) - step @ (A @ step)
-        rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, 1)
-        accept = (cost_new < cost) & jnp.isfinite(cost_new)
-        # No new Jacobian after the last step: nothing would use it.
-        keep = lambda _: (jnp.where(accept, cost_new, cost), A, g)  # noqa: E731
-        cost2, A2, g2 = jax.lax.cond(accept & (c["k"] + 1 < max_steps), normal, keep, z_new)
-        small = jnp.max(jnp.abs(step)) <= rtol * (1 + jnp.max(jnp.abs(z)))
-        flat = accept & (cost - cost_new <= rtol * cost)
-        grow = jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3).astype(dt)
-        return dict(
-            z=jnp.where(accept, z_new, z),
-            cost=cost2,
-            A=A2,
-            g=g2,
-            lam=jnp.where(accept, lam * grow, lam * c["nu"]),
-            nu=jnp.where(accept, jnp.asarray(2, dt), c["nu"] * 2),
-            k=c["k"] + 1,
-            jacobians=c["jacobians"] + accept.astype(jnp.int32),
-            done=small | flat,
-        )
-
-    z0 = jnp.zeros(n, dt)
-    cost, A, g = normal(z0)
-    carry = dict(
-        z=z0,
-        cost=cost,
-        A=A,
-        g=g,
-        lam=jnp.asarray(1e-3, dt),
-        nu=jnp.asarray(2, dt),
-        k=jnp.asarray(0, jnp.int32),
-        jacobians=jnp.asarray(1, jnp.int32),
-        done=jnp.asarray(False),
-    )
-    out = jax.lax.while_loop(cond, body, carry)
-    return u0 + d * out["z"], out["k"], out["jacobians"]
-
-
-def run_proposal_fused(
-    case: Case,
-    dtype="float64",
-    repeats=3,
-    budget_s=10.0,
-    rtol=None,
-    subsample=1.0,
-    schedule=None,
-    final_steps=100,
-) -> dict:
-    """The prototype `_lm_normal`, with fitters' column scaling (unit columns of J at the
-    start, of the first stage's problem) inside the timed run.  `schedule`: subsample
-    fractions, coarse to fine, each stage but the last at rtol 1e-4; the last stage takes
-    at most `final_steps` steps (1: one Gauss-Newton step at full resolution, kept if it
-    lowers the cost)."""
-    rtol = (1e-10 if dtype == "float64" else 1e-6) if rtol is None else rtol
-    stages = tuple(schedule) if schedule else (subsample,)
-    name = "fused LM (JᵀJ + Cholesky, one compiled loop)"
-    if schedule and final_steps == 1:
-        name += ", then 1 full-resolution step"
-    base = dict(
-        sweep="proposal",
-        method=f"proposal: {name}",
-        peer=False,
-        library="invlight (prototype)",
-        solver="lm-normal",
-        dtype=dtype,
-        rtol=rtol,
-        subsample=stages[-1],
-        max_steps=100,
-        schedule=None if schedule is None else "->".join(f"{f:g}" for f in schedule),
-        **case.describe,
-    )
-    try:
-        problems = [_peer_problem(case, dtype, None, f) for f in stages]
-        jd = problems[0][1][1].dtype
-        u_start = jnp.asarray(problems[0][2], jd)
-        tols = [jnp.asarray(1e-4 if k + 1 < len(stages) else rtol, jd) for k in range(len(stages))]
-
-        def once():
-            objective, args, _ = problems[0]
-            norms = jnp.linalg.norm(_jacobian(objective, u_start, args), axis=0)
-            d = jnp.where(norms > 0, 1 / jnp.where(norms > 0, norms, 1), 1)
-            u, steps, jacobians = u_start, 0, 0
-            for i, ((objective, args, _), tol) in enumerate(zip(problems, tols)):
-                limit = final_steps if i + 1 == len(stages) else 100
-                u, k, j = _lm_normal(objective, u, d, args, limit, tol)
-                steps, jacobians = steps + int(k), jacobians + int(j)
-            return np.asarray(u), steps, jacobians
-
-        (u, steps, jacobians), timing = _measure(once, repeats, budget_s)
-        values = _values(case, u)
-        error, worst = _param_error(case, values)
-        fwd = forward_seconds(case, dtype)
-        per_step = timing["seconds"] / max(steps, 1)
-        return _row(
-            **base,
-            **timing,
-            steps=steps,
-            jacobians=jacobians + 1,
-            status="converged" if steps < 100 * len(stages) or final_steps < 100 else "max_steps",
-            param_error=error,
-            worst_parameter=worst,
-            rmse=_rmse(case, values),
-            seconds_per_step=per_step,
-            forward_seconds=fwd,
-            step_cost_in_forward_evals=per_step / fwd,
-            note="fwd = one full-resolution forward evaluation",
-        )
-    except Exception as e:
-        traceback.print_exc(file=sys.stderr)
-        return _failed(base, e)
 
 
 # --- configurations -------------------------------------------------------------------------------
@@ -1093,8 +852,11 @@ class Job:
     emits: bool = False
 
 
-QUICK_DEADLINE_S = 120.0  # quick mode: optional rows start only before this much wall time
+# Quick mode: optional rows start only before this much wall time (one that compiles can
+# take 30 s on a loaded 2-core machine; the whole run is meant to take under ~150 s).
+QUICK_DEADLINE_S = 110.0
 QUICK_MAX_STEPS = 150  # quick mode: solver steps at most (recorded in each row)
+QUICK_ADAM_STEPS = 60  # quick mode, invlight's Adam (far from converged either way)
 
 
 def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
@@ -1116,73 +878,67 @@ def _plan(kind: str, cases: Cases) -> tuple[list[Job], dict]:
     inv = functools.partial(run_invlight, repeats=reps, budget_s=budget, max_steps=steps)
 
     def adam_steps(solver):  # full mode: Adam's 400 default steps cost ~4 min a run
-        return dict(max_steps=200) if solver == "adam" and not quick else {}
+        if solver != "adam":
+            return {}
+        return dict(max_steps=QUICK_ADAM_STEPS if quick else 200)
 
     sci = functools.partial(run_scipy, repeats=reps, budget_s=budget)
-    if kind == "tiny":
-        add(inv, fixed, solver="bfgs", dtype="float64")
-        add(sci, fixed, jac="2-point")
+    if kind == "tiny":  # the machinery, on every kind of row, in seconds per row
+        tiny = functools.partial(inv, fixed, repeats=1, budget_s=0.0)
+        for solver in INVLIGHT_SOLVERS:
+            limit = 20 if solver == "adam" else QUICK_MAX_STEPS
+            add(tiny, solver=solver, dtype="float64", max_steps=limit)
+        add(tiny, solver="lm", dtype="float32", subsample=SCHEDULES[0], sweep="subsample")
+        add(sci, fixed, jac="2-point", repeats=1, budget_s=0.0)
+        add(sci, fixed, jac="jax", repeats=1, budget_s=0.0)
         add(run_adam_peer, fixed, rate=0.03, steps=20, repeats=1, budget_s=0.0)
         return plan, ref
 
-    # The comparison: every solver in both dtypes, both scipy peers, Adam; one free set.
-    # (Quick mode: what a loaded machine may skip, to stay within its time, comes last.)
-    for solver in ("lm", "bfgs"):
-        for dtype in ("float64", "float32"):
-            add(inv, fixed, solver=solver, dtype=dtype)
+    # The comparison, one free set: the default (lm) in both dtypes, both scipy peers,
+    # every other solver, Adam, coarse to fine.  Quick mode: the optional jobs after these
+    # start only while the run is within QUICK_DEADLINE_S, the most telling first.
+    for dtype in ("float64", "float32"):
+        add(inv, fixed, solver="lm", dtype=dtype)
     add(sci, fixed, jac="2-point")
     add(sci, fixed, jac="jax")
-    for tol in (1e-4, 1e-6) if quick else TOLERANCES:
-        add(sci, fixed, jac="2-point", tol=tol, sweep="tolerance")
-        add(sci, fixed, jac="jax", tol=tol, sweep="tolerance")
-    for solver in ("dogleg", "gn", "adam"):
+    for solver in ("bfgs", "dogleg", "gn", "adam"):
         add(inv, fixed, solver=solver, dtype="float64", **adam_steps(solver))
     rates = ADAM_RATES[2:]
-    sweep = functools.partial(_adam_sweep, fixed, rates, 600 if quick else 300, reps, budget)
+    sweep = functools.partial(_adam_sweep, fixed, rates, 300, reps, budget, rerun=not quick)
     plan.append(Job(sweep, emits=True))
+    # Coarse to fine (fitters' subsample schedules): the first in float32 is likely the
+    # fastest to the target.
+    add(inv, fixed, solver="lm", dtype="float32", subsample=SCHEDULES[0], sweep="subsample")
     # The presets of `invlight fit --quality`.  Quick: on the no-cutoff set, where balanced
     # and accurate reuse the compiled lm steps above; full: on the reference's own list too.
-    for case in (fixed,):
-        for name, q in fitters.QUALITIES.items():
-            q = dict(q)
-            add(
-                inv,
-                case,
-                solver=q.pop("solver", "lm"),
-                quality=name,
-                sweep="quality",
-                optional=quick and name == "fast",
-                **q,
-            )
+    # (Quick mode: those that compile nothing new, full-resolution presets, always; the
+    # rest are optional, the cheap first.)
+    presets = {name: dict(q) for name, q in fitters.QUALITIES.items()}
+    for name in [n for n in presets if presets[n].get("subsample", 1.0) == 1.0]:
+        q = presets.pop(name)
+        solver = q.pop("solver", "lm")
+        add(inv, fixed, solver=solver, quality=name, sweep="quality", **q)
+    for tol in (1e-4, 1e-6) if quick else TOLERANCES:
+        add(sci, fixed, jac="2-point", tol=tol, sweep="tolerance", optional=quick)
+        add(sci, fixed, jac="jax", tol=tol, sweep="tolerance", optional=quick)
+    for name, q in presets.items():
+        solver = q.pop("solver", "lm")
+        add(inv, fixed, solver=solver, quality=name, sweep="quality", optional=quick, **q)
+    for schedule in SCHEDULES:
+        for dtype in ("float32", "float64"):
+            if (schedule, dtype) != (SCHEDULES[0], "float32"):
+                sub = dict(subsample=schedule, sweep="subsample", optional=quick)
+                add(inv, fixed, solver="lm", dtype=dtype, **sub)
+    add(inv, fixed, solver="bfgs", dtype="float32", optional=quick)
     for solver in ("dogleg", "gn", "adam"):
         add(inv, fixed, solver=solver, dtype="float32", optional=True, **adam_steps(solver))
-    # Proposals: measured prototypes of a faster default, kept out of `rows`.
-    add(run_proposal_fused, fixed, "float64", reps, budget, where="proposals", optional=True)
-    for dtype in ("float64", "float32"):
-        add(
-            run_proposal_fused,
-            fixed,
-            dtype,
-            reps,
-            budget,
-            schedule=(0.05, 1.0),
-            final_steps=1,
-            where="proposals",
-            optional=True,
-        )
     if quick:
         return plan, ref
-    add(run_proposal_fused, fixed, "float32", reps, budget, where="proposals")
-    add(run_proposal_cholesky, fixed, "float64", reps, budget, where="proposals")
-    for frac in SUBSAMPLES[1:]:
-        add(run_proposal_fused, fixed, "float64", reps, budget, subsample=frac, where="proposals")
     plan.append(Job(scaling, where="scaling"))
     # Full mode, after the scaling study: the knob sweeps, with LM (the default).
     for frac in SUBSAMPLES[1:]:
         for dtype in ("float64", "float32"):
             add(inv, fixed, solver="lm", dtype=dtype, subsample=frac, sweep="subsample")
-    for dtype in ("float64", "float32"):
-        add(inv, fixed, solver="lm", dtype=dtype, schedule=(0.05, 1.0), sweep="subsample")
     for tol in TOLERANCES:
         for dtype in ("float64", "float32"):
             add(inv, fixed, solver="lm", dtype=dtype, rtol=tol, atol=tol * 1e-4, sweep="tolerance")
@@ -1270,7 +1026,6 @@ def headline(rows) -> dict:
             and r["dtype"] == "float64"
             and r["rtol"] is None
             and r["subsample"] == 1.0
-            and r["schedule"] is None
             and r["sweep"] == "solver"
         )
     )
@@ -1309,6 +1064,8 @@ def _fmt(x, spec=".3g"):
         return "yes" if x else ""
     if isinstance(x, float):
         return "inf" if math.isinf(x) else format(x, spec)
+    if isinstance(x, list | tuple):  # a coarse-to-fine subsample schedule
+        return ",".join(f"{v:g}" for v in x)
     return str(x)
 
 
@@ -1339,7 +1096,6 @@ def _knob_text(r) -> str:
     parts = []
     for k in (
         "subsample",
-        "schedule",
         "rtol",
         "tol",
         "mode",
@@ -1395,13 +1151,6 @@ def write_markdown(path: Path, record: dict) -> None:
     ]
     lines += _headline_lines(h)
     lines += ["", "## Rows", ""] + _table(record["rows"])
-    if record.get("proposals"):
-        lines += [
-            "",
-            "## Proposals (measured prototypes; not what `invlight fit` runs, not in `rows`)",
-            "",
-        ]
-        lines += _table(record["proposals"])
     if record.get("scaling"):
         lines += ["", "## Scaling", ""] + _scaling_lines(record["scaling"])
     lines += ["", "## Notes", ""] + [f"- {n}" for n in NOTES]
@@ -1474,12 +1223,16 @@ def _scaling_lines(rows) -> list[str]:
 
 NOTES = (
     "seconds: median of the timed runs after one warm-up run (`runs` of them; quick mode "
-    "and long rows stop early once the timed runs pass a budget: at least one); compile s: "
-    "the warm-up's excess over that median.",
+    "and long rows stop early once the timed runs pass a budget: at least one; a warm-up "
+    "in which JAX compiled nothing counts as the first); compile s: the warm-up's excess "
+    "over that median.",
     "invlight's seconds are the whole of `fitters.fit` (the start and end Jacobians, "
     "gauges and uncertainties included); s/step is the time inside its solver loops per "
-    "step; step / fwd is that in units of one jitted forward evaluation (fwd ms) of the "
-    "same residual.",
+    "step (`result.stats` solve_seconds / steps, of the median-timed run; step_seconds in "
+    "results.json: its median jitted step); step / fwd is that in units of one jitted "
+    "forward evaluation (fwd ms) of the same residual at full resolution.",
+    "subsample=0.0625,1 (and the like): fitters' coarse-to-fine schedule, one fit that "
+    "solves on 1/16 of the covered pixels, then refines on all of them.",
     "scipy: least_squares(method='trf', x_scale='jac') on u (fitters' unconstrained "
     "coordinates), residual float64 and jitted; steps = nfev; its Jacobians cost 14 "
     "forward evaluations each (2-point) or one jitted jax.jacfwd.",
@@ -1490,9 +1243,6 @@ NOTES = (
     "(all of the process, not the fit's increment).",
     "free 'all' rows fit the cutoff too (invlight only: annealed, then searched), 'no-cutoff' "
     "rows hold it at its true value; the headline uses 'no-cutoff' rows only.",
-    "The benchmark patches fitters._fit while it runs (see fitters/bench.py, _instrumented): "
-    "one solver object per configuration (Adam would recompile on every fit), a _STATIC "
-    "cache that accepts GaussNewton (else solver='gn' raises TypeError), and timers.",
 )
 
 
@@ -1579,7 +1329,7 @@ def write_outputs(out: Path, record: dict) -> None:
     record["headline"] = headline(record["rows"])
     fitters.write_json(out / "results.json", _json_safe(record))
     write_markdown(out / "results.md", record)
-    plot(out / "tradeoff.png", record["rows"] + record.get("proposals", []))
+    plot(out / "tradeoff.png", record["rows"])
 
 
 def _json_safe(x):
@@ -1609,7 +1359,6 @@ def run(out_dir, kind: str = "quick", *, seed: int = 0, log=sys.stderr) -> dict:
         kind=kind,
         machine=machine(),
         rows=[],
-        proposals=[],
     )
     plan, ref = _plan(kind, cases)
     ref_case = cases.get(ref["views"], ref["size"], free="all")
@@ -1826,7 +1575,6 @@ def scaling(
             kind="scaling",
             machine=machine(),
             rows=[],
-            proposals=[],
             reference=dict(description="scaling only"),
         )
     record.setdefault("scaling", [])
