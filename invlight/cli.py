@@ -58,15 +58,13 @@ def _scale(text: str) -> float:
 
 
 def _fractions(text: str) -> tuple[float, ...]:
+    """Numbers separated by commas (`fit` checks that they are an ascending schedule)."""
     try:
-        levels = tuple(float(x) for x in text.split(","))
+        return tuple(float(x) for x in text.split(","))
     except ValueError:
-        levels = ()
-    if not levels or not all(0 < f <= 1 for f in levels) or list(levels) != sorted(levels):
         raise argparse.ArgumentTypeError(
-            f"expected a fraction in (0, 1] or an ascending list, e.g. 0.0625,1; got {text!r}"
-        )
-    return levels
+            f"expected a fraction or an ascending list of them, e.g. 0.0625,1; got {text!r}"
+        ) from None
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -460,6 +460,9 @@ def test_fit_transposed_view_matrix(image_set, capfd):
         (["--solver", "newton"], ["--solver", "newton"]),
         (["--dtype", "float16"], ["--dtype", "float16"]),
         (["--bogus"], ["--bogus"]),
+        (["--subsample", "half"], ["--subsample", "half"]),
+        (["--subsample", "1,0.25"], ["subsample", "ascending"]),
+        (["--subsample", "0"], ["subsample", "(0, 1]"]),
     ],
 )
 def test_fit_bad_option(image_set, capfd, extra, mentions):

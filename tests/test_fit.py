@@ -11,6 +11,7 @@ import data_synth
 import fitters
 from fitters._params import group_value
 from invlight import InvlightError
+from invlight._render import gbuffers
 
 
 def truth(s, name):
@@ -45,6 +46,21 @@ def test_noise_free_round_trip_recovers_every_parameter(spot, dtype, tol):
     fit_json = result.to_json()
     assert fit_json["format"] == "invlight.fit/1"
     assert len(fit_json["parameters"]) == len(result.parameters)
+
+
+def test_coarse_to_fine_schedule_reaches_the_full_resolution_answer(spot):
+    """subsample=(1/4, 1): annealed on a quarter of the pixels, finished on all of them;
+    the answer is the full-resolution one (noise-free: the truth)."""
+    result = fitters.fit(spot.scene, list(spot.images), subsample=(0.25, 1.0))
+    assert result.converged, result.stats
+    assert result.stats["subsample"] == [0.25, 1.0]
+    covered = sum(len(gb.pixel) for gb in gbuffers(spot.scene))
+    assert result.stats["n_residuals"] == 3 * covered  # the analysis: every covered pixel
+    for p in result.parameters:
+        if not p["name"].endswith("spot_cutoff"):
+            assert rel_error(spot, p) <= 1e-6, p
+    with pytest.raises(InvlightError, match="ascending"):
+        fitters.fit(spot.scene, list(spot.images), subsample=(1.0, 0.5))
 
 
 def test_cutoff_from_five_degrees_off_in_vertex_mode():
