@@ -14,9 +14,16 @@ import equinox as eqx
 import jax
 import numpy as np
 
-__all__ = ["Material", "Light", "LightModel", "is_concrete"]
+__all__ = ["MAX_MAGNITUDE", "Material", "Light", "LightModel", "is_concrete"]
 
 _GREY02 = (0.2, 0.2, 0.2)
+
+# The largest magnitude of any value in a record (a coordinate, a colour, a coefficient),
+# and of a positional light's xyz/w.  Values are squared on the way through the model and
+# the fitter (distances, the fitters' transforms, residuals), and both run in float32 too:
+# 1e15 squared is 1e30, which still leaves float32's range (3.4e38) room for sums over
+# millions of pixels.  A larger number in a scene is a typo or a unit mix-up.
+MAX_MAGNITUDE = 1e15
 
 
 def is_concrete(x) -> bool:
@@ -41,6 +48,11 @@ def _check(record: str, name: str, x, shape: tuple[int, ...], lo=0.0, hi=math.in
     v = np.asarray(x, dtype=np.float64)
     if not np.all(np.isfinite(v)):
         raise ValueError(f"`{where}` must be finite; got {v.tolist()}")
+    if hi == math.inf and np.any(np.abs(v) > MAX_MAGNITUDE):
+        raise ValueError(
+            f"`{where}` must lie within +-{MAX_MAGNITUDE:g} (larger values overflow float32 "
+            f"once squared); got {v.tolist()}"
+        )
     if np.any(v < lo) or np.any(v > hi):
         allowed = f"be >= {lo:g}" if hi == math.inf else f"lie in [{lo:g}, {hi:g}]"
         raise ValueError(f"`{where}` must {allowed}; got {v.tolist()}")
@@ -95,11 +107,26 @@ class Light(eqx.Module):
             c = float(np.asarray(self.spot_cutoff))
             if 90.0 < c < 180.0:
                 raise ValueError(f"`Light.spot_cutoff` must lie in [0, 90] or be 180; got {c}")
-        if is_concrete(self.attenuation) and not np.any(np.asarray(self.attenuation) > 0):
-            raise ValueError(
-                "`Light.attenuation` (k0, k1, k2) must not be all zero; got "
-                f"{np.asarray(self.attenuation).tolist()}"
-            )
+        if is_concrete(self.attenuation):
+            k = np.asarray(self.attenuation, dtype=np.float64)
+            if not np.any(k > 0):
+                raise ValueError(
+                    f"`Light.attenuation` (k0, k1, k2) must not be all zero; got {k.tolist()}"
+                )
+            if np.max(k) < 1 / MAX_MAGNITUDE:
+                # att = 1 / (k0 + k1 d + k2 d^2) would make the light more than 1e15 times
+                # brighter than its colours: the image's squares overflow float32.
+                raise ValueError(
+                    f"`Light.attenuation` (k0, k1, k2) must not all be below "
+                    f"{1 / MAX_MAGNITUDE:g}; got {k.tolist()}"
+                )
+        if is_concrete(self.position):
+            p = np.asarray(self.position, dtype=np.float64)
+            if p[3] != 0 and np.any(np.abs(p[:3]) > MAX_MAGNITUDE * abs(p[3])):
+                raise ValueError(
+                    f"`Light.position` (x, y, z, w) must have x/w, y/w and z/w within "
+                    f"+-{MAX_MAGNITUDE:g} (the light's place); got {p.tolist()}"
+                )
         if is_concrete(self.spot_direction) and not np.any(np.asarray(self.spot_direction)):
             raise ValueError("`Light.spot_direction` must be non-zero; got [0, 0, 0]")
 

@@ -25,7 +25,7 @@ import trimesh
 from ._camera import check_matrix
 from ._errors import InvlightError
 from ._image import _ENCODINGS, IMAGE_EXTENSIONS, read_image, write_atomically
-from ._records import Light, LightModel, Material
+from ._records import MAX_MAGNITUDE, Light, LightModel, Material
 
 __all__ = [
     "FORMAT",
@@ -45,8 +45,10 @@ FORMAT = "invlight.scene/1"
 SHADINGS = ("fragment", "vertex")
 MAX_IMAGE_SIDE = 16384  # larger than any camera; a bigger number is a typo or a unit mix-up
 # Farther from the origin than any mesh in any unit; beyond, squared distances overflow
-# float32 and, from about 1e154, float64 (ray casting squares coordinates too).
-MAX_COORDINATE = 1e15
+# float32 and, from about 1e154, float64 (ray casting squares coordinates too).  Every other
+# number of a scene (colours, attenuation, light positions, matrix entries) has the same
+# bound, the records' MAX_MAGNITUDE, checked here entry by entry so that the error names it.
+MAX_COORDINATE = MAX_MAGNITUDE
 
 # Parameter groups a fit may free, by kind: `material.<field>`, `lights.<i>.<field>`,
 # `light_model.<field>`.
@@ -229,6 +231,17 @@ class _Reader:
             self.fail(f"must be a finite number; got {_describe(v)}")
         return x
 
+    def bounded(self) -> float:
+        """A number within +-MAX_MAGNITUDE: a value of the model (a colour, a coordinate, a
+        matrix entry), which is squared somewhere on its way through float32."""
+        x = self.number()
+        if abs(x) > MAX_MAGNITUDE:
+            self.fail(
+                f"must lie within +-{MAX_MAGNITUDE:g} (larger values overflow float32 once "
+                f"squared); got {_describe(self.value)}"
+            )
+        return x
+
     def integer(self, lo: int, hi: int) -> int:
         x = self.number()
         if not (x.is_integer() and lo <= x <= hi):
@@ -248,9 +261,10 @@ class _Reader:
         return self.value
 
     def vector(self, n: int) -> np.ndarray:
+        """A list of n numbers, each within +-MAX_MAGNITUDE (see `bounded`)."""
         if not (isinstance(self.value, list) and len(self.value) == n):
             self.fail(f"must be a list of {n} numbers; got {_describe(self.value)}")
-        return np.array([item.number() for item in self.items()], dtype=np.float64)
+        return np.array([item.bounded() for item in self.items()], dtype=np.float64)
 
     def matrix(self) -> np.ndarray:
         """A (4, 4) invertible matrix, written as a list of 4 rows."""
