@@ -44,11 +44,13 @@ from ._params import (
     to_value,
 )
 from ._problem import LOSSES, make_problem, residuals
-from ._solvers import SOLVERS, jacobian, make_solver
+from ._solvers import SOLVERS, HessianForm, jacobian, make_solver
 
 __all__ = ["FitResult", "fit", "SOLVERS", "QUALITIES"]
 
 SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
+STALL = 10  # steps without progress that end a trust-region solve
+SETTLED = 100  # an improving step that moves no value by more than SETTLED * rtol ends it
 # Tolerances by working precision, and the user-facing speed/accuracy presets.
 QUALITIES = {
     "fast": dict(dtype="float32", rtol=1e-4, atol=1e-7, subsample=(0.0625, 0.25)),
@@ -198,7 +200,8 @@ def _step(solver, objective, z, state, args):
 
 def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost, step_times):
     """Run `solver` from z0 as a loop of jitted steps, appending each step's seconds to
-    `step_times`.  Returns (z, steps, status, result)."""
+    `step_times`; `on_cost(z, cost)` after each step may end the solve (converged) by
+    returning True.  Returns (z, steps, status, result)."""
     options, tags = {}, frozenset()
     # A new state carries a new linearisation jaxpr, which jit compares by identity: reuse
     # the first one's static parts, so that later stages and fits hit the compiled step.
@@ -225,6 +228,10 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost, ste
     z, steps, status, result = z0, 0, "max_steps", optx.RESULTS.successful
     # optax's Adam raises a float to its int32 step count, which strict promotion refuses.
     promotion = "standard" if isinstance(solver, optx.OptaxMinimiser) else None
+    # A trust-region solve that has not lowered its best cost by rtol in STALL steps is at
+    # the cost's rounding floor (where a parameter at a range end, whose transform is
+    # flat, can wander without changing anything): it has converged.
+    best, since = math.inf, 0
     while steps < max_steps:
         t0 = time.perf_counter()
         with jax.numpy_dtype_promotion(promotion or jax.config.jax_numpy_dtype_promotion):
@@ -234,10 +241,18 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost, ste
         steps += 1
         size = float(jnp.max(jnp.abs(z_new - z)))
         z = z_new
-        on_cost(z, cost)
+        settled = on_cost(z, cost)
         progress(stage, steps, cost, size)
         if bool(done):
             status = "converged" if result == optx.RESULTS.successful else "failed"
+            break
+        if settled and steps > 1:
+            status = "converged"
+            break
+        since = 0 if cost < best * (1 - solver.rtol) else since + 1
+        best = min(best, cost)
+        if isinstance(solver, HessianForm) and since >= STALL:
+            status = "converged"
             break
     return z, steps, status, result
 
@@ -362,11 +377,20 @@ def fit(
         best["cost"] = math.inf  # each stage has its own objective
 
         def on_cost(z, cost):
+            """Records the step; True when an improving step moved no value by more than
+            rtol of itself (in z it may still move far: near a range end the transforms
+            are flat, and there the solve would creep on for hundreds of steps)."""
             nonlocal steps
             steps += 1  # counted here, so that an interrupted stage's steps count too
             history.append(cost)
-            if cost < best["cost"]:
-                best.update(cost=cost, u=_moved(u, moving, d, z))
+            if not cost < best["cost"]:
+                return False
+            before = _values(sub, best["u"]) if math.isfinite(best["cost"]) else None
+            best.update(cost=cost, u=_moved(u, moving, d, z))
+            if before is None:
+                return False
+            change = np.abs(_values(sub, best["u"]) - before)
+            return bool(np.all(change <= SETTLED * rtol * np.maximum(np.abs(before), 1e-3)))
 
         args = (problem, cast(u), cast(d[list(moving)]), cast(width))
         t0 = time.perf_counter()
@@ -596,14 +620,18 @@ def _value_rss(at, values, problem):
 
 
 def _best_colours(G, g, v, colours, params) -> np.ndarray:
-    """v with the entries `colours` moved to the minimum of the linear model (G = JᵀJ,
-    g = Jᵀr at v, in values), within their bounds."""
+    """v with the entries `colours` moved towards the minimum of the linear model (G = JᵀJ,
+    g = Jᵀr at v, in values)."""
     c = np.asarray(colours)
     scale = np.sqrt(np.maximum(np.diag(G)[c], 1e-300))
     A = G[np.ix_(c, c)] / np.outer(scale, scale)
     step = -(np.linalg.pinv(A, rcond=1e-10, hermitian=True) @ (g[c] / scale)) / scale
+    # Never onto a bound, where the transforms are flat and a solver could not leave:
+    # at most three quarters of the way from the start to either end.
     out = np.array(v, np.float64)
-    out[c] = [min(max(v[i] + s, params[i].lo), params[i].hi) for i, s in zip(c, step)]
+    for i, s in zip(c, step):
+        lo, hi = params[i].lo, params[i].hi
+        out[i] = min(max(v[i] + s, v[i] - 0.75 * (v[i] - lo)), v[i] + 0.75 * (hi - v[i]))
     return out
 
 

@@ -172,12 +172,13 @@ class HessianForm(optx.AbstractLeastSquaresSolver):
             accept, accepted, rejected, state.descent_state
         )
         y_descent, descent_result = self.descent.step(step_size, descent_state)
-        # Also stop when the model promises less than the tolerance from the next step (as
-        # MINPACK does): at the cost's rounding floor steps are only ever rejected, and
-        # would be until the damping grew without bound.
+        # Also stop when the model promises less than rtol of the cost from the next step
+        # (as MINPACK does): at the cost's rounding floor steps are only ever rejected, and
+        # would be until the damping grew without bound.  (Relative only: an absolute
+        # floor would stop noise-free fits short of the precision they can reach.)
         g, H = f_info.grad, f_info.hessian.matrix
         predicted = -(g @ y_descent + 0.5 * y_descent @ (H @ y_descent))
-        terminate = terminate | (predicted <= self.atol + self.rtol * f_info.f)
+        terminate = terminate | (predicted <= self.rtol * f_info.f)
         result = optx.RESULTS.where(
             search_result == optx.RESULTS.successful, descent_result, search_result
         )
