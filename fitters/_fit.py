@@ -456,7 +456,15 @@ def fit(
     # is zero, though the images do determine it (to about a pixel).  The residuals are
     # GL's exact ones.
     G, _, rss, m = _value_gram(at, v, problem64, jnp.asarray(smoothing0))
-    G, rss = np.asarray(G)[np.ix_(active, active)], float(rss)
+    G = np.asarray(G)
+    if spot:
+        # Everything but the cutoffs on GL's exact edge: the smoothed edge's tails light
+        # pixels that no light reaches, and would make a colour seen nowhere look measured.
+        G_exact = np.array(_value_gram(at, v, problem64, jnp.asarray(0.0))[0])
+        cut = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
+        G_exact[cut, :], G_exact[:, cut] = G[cut, :], G[:, cut]
+        G = G_exact
+    G, rss = G[np.ix_(active, active)], float(rss)
     # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
     for g in find_gauges(G, [names[i] for i in active]):
         g = Degeneracy(tuple(active[i] for i in g.members), tuple(active[i] for i in g.held))

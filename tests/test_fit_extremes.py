@@ -436,7 +436,8 @@ _BY_NAME = {c.name: c for c in CASES}
 # Known bugs in fitters, by (case, dtype), for each test; the reasons say what goes wrong
 # and why.  (Fixed since this matrix was written: the cutoff alone crashed with a
 # TypeError; range-end truths ended at max_steps or, with an absolute cost tolerance,
-# 1e-6 short; the colours' linear start landed on a bound, where the transform is flat.)
+# 1e-6 short; the colours' linear start landed on a bound, where the transform is flat;
+# a cone lighting no pixel was analysed on the smoothed edge, and its colour called measured.)
 _BUGS: dict[str, dict[tuple[str, str], tuple[str, type | None]]] = {
     "json": {},
     "values": {},
@@ -455,20 +456,6 @@ _bug(
     ["float32"],
     "fitters: float32 creeps towards the range end (the sin transform is flat there) and "
     "stops with shininess 23.976 (truth 24): 1.01e-3 relative, just over float32's 1e-3",
-)
-_bug(
-    "values",
-    "cutoff_1_lights_no_pixel",
-    DTYPES,
-    "fitters: no pixel is in the true cone, yet material.diffuse is reported identifiable "
-    "with a finite stderr (value 0, rmse 0.02); the gauge check runs on the 0.0625-degree "
-    "smoothed edge, whose tails light pixels, not on GL's exact one",
-)
-_bug(
-    "status",
-    "cutoff_1_lights_no_pixel",
-    DTYPES,
-    "fitters: 'converged' without a warning, though the light reaches no pixel",
 )
 _bug(
     "values",
