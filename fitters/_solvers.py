@@ -44,6 +44,8 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2
             atol,
             optx.DampedNewtonDescent(lx.Cholesky()),
             optx.ClassicalTrustRegion(),
+            # Damping λ = 1/100 of JᵀJ's unit diagonal at first (the fit scales J's columns
+            # to unit norm), not optimistix's 1: 10 steps instead of 16 on spot_sphere.
             initial_step_size=100,
         )
     if name == "dogleg":
