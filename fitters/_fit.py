@@ -12,6 +12,7 @@ shrinks over stages to GL's exact step (`SPOT_SCHEDULE`, degrees).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -183,8 +184,9 @@ class _Progress:
             sys.stderr.write("\n")
 
 
+# By solver, objective and shapes: (the residuals' shape, whose tracing costs ~0.1 s, and
+# the static parts of the solver's state).
 _STATIC: dict = {}
-_F_STRUCT: dict = {}  # the residuals' shape, by the same key (tracing costs ~0.1 s)
 
 
 @eqx.filter_jit
@@ -216,25 +218,31 @@ def _solve(solver, objective, z0, args, max_steps, progress, stage, on_cost, ste
         hash(key)
     except TypeError:  # a solver holding unhashable fields (GaussNewton's learning rate)
         key = (id(solver),) + key[1:]
-    if key not in _F_STRUCT:
-        _F_STRUCT[key] = jax.eval_shape(lambda: objective(z0, args)[0])
-    state = solver.init(objective, z0, args, options, _F_STRUCT[key], None, tags)
+    f_struct, static = _STATIC.get(key, (None, None))
+    if f_struct is None:
+        f_struct = jax.eval_shape(lambda: objective(z0, args)[0])
+    state = solver.init(objective, z0, args, options, f_struct, None, tags)
     # optimistix makes some scalars of its state (the trust region's step size) in the
     # default float type; with x64 on they would turn a float32 solve into a mixed one.
     state = _cast_floats(state, z0.dtype)
-    static = _STATIC.setdefault(key, eqx.filter(state, eqx.is_array, inverse=True))
+    if static is None:
+        static = eqx.filter(state, eqx.is_array, inverse=True)
+        _STATIC[key] = (f_struct, static)
     state = eqx.combine(eqx.filter(state, eqx.is_array), static)
 
     z, steps, status, result = z0, 0, "max_steps", optx.RESULTS.successful
     # optax's Adam raises a float to its int32 step count, which strict promotion refuses.
-    promotion = "standard" if isinstance(solver, optx.OptaxMinimiser) else None
+    if isinstance(solver, optx.OptaxMinimiser):
+        promotion = jax.numpy_dtype_promotion("standard")
+    else:
+        promotion = contextlib.nullcontext()
     # A trust-region solve that has not lowered its best cost by rtol in STALL steps is at
     # the cost's rounding floor (where a parameter at a range end, whose transform is
     # flat, can wander without changing anything): it has converged.
     best, since = math.inf, 0
     while steps < max_steps:
         t0 = time.perf_counter()
-        with jax.numpy_dtype_promotion(promotion or jax.config.jax_numpy_dtype_promotion):
+        with promotion:
             z_new, state, done, result, cost = _step(solver, objective, z, state, args)
         cost = float(cost)  # (waits for the step)
         step_times.append(time.perf_counter() - t0)
@@ -385,11 +393,12 @@ def fit(
             history.append(cost)
             if not cost < best["cost"]:
                 return False
-            before = _values(sub, best["u"]) if math.isfinite(best["cost"]) else None
+            before = best.get("values") if math.isfinite(best["cost"]) else None
             best.update(cost=cost, u=_moved(u, moving, d, z))
+            best["values"] = _values(sub, best["u"])
             if before is None:
                 return False
-            change = np.abs(_values(sub, best["u"]) - before)
+            change = np.abs(best["values"] - before)
             return bool(np.all(change <= SETTLED * rtol * np.maximum(np.abs(before), 1e-3)))
 
         args = (problem, cast(u), cast(d[list(moving)]), cast(width))
