@@ -73,15 +73,10 @@ NOISE = "gaussian:0.01"
 ADAM_RATES = (1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
 NO_COMPILE_S = 0.005  # a warm-up with less JAX compile time than this compiled nothing
 
-KEYS = (
-    "sweep",
-    "method",
-    "peer",
-    "library",
+KNOBS = (
     "solver",
     "dtype",
     "free",
-    "n_free",
     "noise",
     "mode",
     "subsample",
@@ -97,6 +92,15 @@ KEYS = (
     "views",
     "width",
     "height",
+)
+
+KEYS = (  # a row's fields, in order: the method, its knobs, then what was measured
+    "sweep",
+    "method",
+    "peer",
+    "library",
+    *KNOBS,
+    "n_free",
     "pixels",
     "n_residuals",
     "seconds",
@@ -122,26 +126,6 @@ KEYS = (
     "peak_rss_first_mb",
     "note",
     "error",
-)
-KNOBS = (
-    "solver",
-    "dtype",
-    "free",
-    "noise",
-    "mode",
-    "subsample",
-    "rtol",
-    "atol",
-    "tol",
-    "quality",
-    "learning_rate",
-    "max_steps",
-    "jac",
-    "x_scale",
-    "lights",
-    "views",
-    "width",
-    "height",
 )
 
 
