@@ -1,6 +1,7 @@
 """The least-squares problem: residuals of predicted against observed covered pixels.
 
-Observed images are linear (sRGB ones were decoded on load).  In a clamped (LDR) scene a
+Observed images are linear (sRGB ones were decoded on load), RGB or RGBA: a pixel whose
+alpha is 0 is left out of the residuals.  In a clamped (LDR) scene a
 pixel channel at the clip level (>= 1) says only "at least this bright": it is censored,
 contributing pred - obs only when the prediction is darker, nothing when brighter.
 """
@@ -12,10 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from invlight import InvlightError
-from invlight._render import Frames, prepare, shade_frames
+from invlight import Frames, InvlightError, prepare, shade_frames
 
-__all__ = ["Problem", "make_problem", "predicted", "residuals"]
+from ._params import records
+
+__all__ = ["LOSSES", "Problem", "Residuals", "make_problem", "predicted", "residuals"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -49,10 +51,10 @@ def make_problem(
     observed, censored, keep = [], [], []
     for i, (gb, image, view) in enumerate(zip(gbufs, images, scene.views)):
         image = np.asarray(image)
-        if image.shape != (view.height, view.width, 3):
+        if image.shape not in ((view.height, view.width, 3), (view.height, view.width, 4)):
             raise InvlightError(
                 f"{view.image}: image is {image.shape[1::-1]} (WxH) with shape {image.shape}; "
-                f"the scene says {view.width}x{view.height} RGB"
+                f"the scene says {view.width}x{view.height} RGB (or RGBA)"
             )
         if len(gb.pixel) == 0:
             # Its image says nothing about the lighting: a camera looking away from the mesh,
@@ -61,10 +63,14 @@ def make_problem(
                 f"views[{i}] ({view.image}): no pixel of this view sees the mesh; is its "
                 "camera looking away, or its view matrix transposed or inverted?"
             )
-        obs = image.reshape(-1, 3)[gb.pixel]
+        obs = image.reshape(-1, image.shape[2])[gb.pixel]
+        # An RGBA image's alpha is its coverage: a pixel with alpha 0 is not observed.
+        opaque = obs[:, 3] > 0 if image.shape[2] == 4 else np.ones(len(obs), bool)
+        obs = obs[:, :3]
         if not np.all(np.isfinite(obs)):
             raise InvlightError(f"{view.image}: non-finite pixel values on the mesh")
         k = rng.random(len(obs)) < subsample if subsample < 1.0 else np.ones(len(obs), bool)
+        k &= opaque
         keep.append(k)
         observed.append(jnp.asarray(obs[k], dtype))
         censored.append(jnp.asarray((obs[k] >= 1.0) & scene.light_model.clamp))
@@ -115,3 +121,27 @@ def residuals(
         r = jnp.where(cens, jnp.minimum(r, 0), r)
         out.append(w * r.reshape(-1))
     return _robust(jnp.concatenate(out), loss, loss_scale)
+
+
+class Residuals(eqx.Module):
+    """The residuals as a function of the free parameters' values (not their transforms):
+    `Residuals(scene, params)(values, problem, spot_smoothing=None)` is the flat residual
+    vector of `residuals`, jittable and differentiable in `values`.  The one residual
+    function of the fit's start and analysis, and of the benchmark's peers."""
+
+    scene: object = eqx.field(static=True)
+    params: tuple = eqx.field(static=True)
+    loss: str = eqx.field(static=True, default="linear")
+    loss_scale: float = eqx.field(static=True, default=0.05)
+
+    def __call__(self, values, problem: Problem, spot_smoothing=None):
+        m, ls, lm = records(self.scene, list(self.params), values)
+        return residuals(
+            m,
+            ls,
+            lm,
+            problem,
+            spot_smoothing=spot_smoothing,
+            loss=self.loss,
+            loss_scale=self.loss_scale,
+        )

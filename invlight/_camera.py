@@ -34,6 +34,46 @@ def check_matrix(m, name: str) -> np.ndarray:
     return a
 
 
+# How far the 3x3 part of a view matrix may be from a rotation, relative to its size: float64
+# round-off of matrices written with a few digits is far below; a scale or shear is far above.
+_ROTATION_TOLERANCE = 1e-6
+
+
+def check_rotation(view, name: str) -> np.ndarray:
+    """Return ``view`` (4, 4) when its 3x3 part is a rotation, or raise InvlightError naming
+    ``name`` and what the part is instead: a reflection (negative determinant, e.g. a
+    negated or axis-flipped matrix), a scale, or a shear.
+
+    A world-to-eye matrix of a camera is a rotation and a translation.  GL accepts others
+    (its modelview may scale), but for a camera they are almost always a convention mistake,
+    and lighting in a scaled or sheared eye space is not the scene's lighting.
+    """
+    a = np.asarray(view, dtype=np.float64)
+    r = a[:3, :3]
+    scale = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))  # rms row length
+    gram = r @ r.T
+    det = float(np.linalg.det(r))
+    if det < 0:
+        raise InvlightError(
+            f"{name}: the 3x3 part has a negative determinant ({det:.3g}): a reflection, not a "
+            "rotation. Were axes flipped (OpenCV-style y down, z forward: flip rows 1 and 2), "
+            "or the matrix negated?"
+        )
+    off = gram - np.diag(np.diag(gram))
+    lengths = np.sqrt(np.diag(gram))
+    if np.abs(off).max() > _ROTATION_TOLERANCE * max(scale * scale, 1e-300):
+        raise InvlightError(
+            f"{name}: the rows of the 3x3 part are not orthogonal (largest dot product "
+            f"{np.abs(off).max():.3g}): a shear, not a rotation"
+        )
+    if np.abs(lengths - 1.0).max() > _ROTATION_TOLERANCE:
+        raise InvlightError(
+            f"{name}: the rows of the 3x3 part have lengths {np.round(lengths, 6).tolist()}, "
+            "not 1: a scale, not a rotation (a view matrix is a rotation and a translation)"
+        )
+    return a
+
+
 def _vec3(v, name: str) -> np.ndarray:
     a = np.array(v, dtype=np.float64)
     if a.shape != (3,) or not np.isfinite(a).all():

@@ -1,12 +1,15 @@
 """Reading and writing the images of an image set (DESIGN.md section 3).
 
-In memory an image is float32 linear RGB of shape (H, W, 3), row 0 at the top.  EXR files
-hold floats as they are; PNG and TIFF files hold 8- or 16-bit integers for [0, 1].  A view's
-`encoding` says whether the stored values are linear or sRGB-encoded.
+In memory an image is float32 linear RGB of shape (H, W, 3), row 0 at the top, or RGBA
+(H, W, 4) when asked for alpha and the file has it (alpha is coverage in [0, 1], never
+sRGB-decoded).  EXR files hold floats as they are; PNG and TIFF files hold 8- or 16-bit
+integers for [0, 1]; JPEG files (read only) hold 8-bit ones.  A view's `encoding` says
+whether the stored values are linear or sRGB-encoded.  A grayscale file is an error unless
+the caller says the view is gray (`channels="gray"`): a gray image where colour was meant
+would otherwise fit silently as three equal channels.
 
-Libraries: OpenEXR for EXR, tifffile for TIFF, Pillow for 8-bit PNG (the last two are what
-skimage.io calls, used directly because its plugin layer is deprecated), and a small codec
-here for 16-bit PNG, which Pillow cannot write in colour and reads in colour as 8-bit.
+Libraries: OpenEXR for EXR, tifffile for TIFF, imagecodecs (libpng, libjpeg) for PNG at 8
+and 16 bits and for JPEG.
 """
 
 from __future__ import annotations
@@ -16,24 +19,41 @@ import ctypes
 import logging
 import os
 import secrets
-import struct
 import sys
 import tempfile
-import zlib
 from pathlib import Path
 
+import imagecodecs
 import numpy as np
 import OpenEXR
-import PIL.Image
 import tifffile
 
 from ._errors import InvlightError
 
-__all__ = ["IMAGE_EXTENSIONS", "linear_to_srgb", "read_image", "srgb_to_linear", "write_image"]
+__all__ = [
+    "CHANNELS",
+    "IMAGE_EXTENSIONS",
+    "JPEG_EXTENSIONS",
+    "image_bits",
+    "linear_to_srgb",
+    "read_image",
+    "srgb_to_linear",
+    "write_image",
+]
 
-IMAGE_EXTENSIONS = (".exr", ".png", ".tif", ".tiff")
+JPEG_EXTENSIONS = (".jpg", ".jpeg")
+IMAGE_EXTENSIONS = (".exr", ".png", ".tif", ".tiff", *JPEG_EXTENSIONS)
+WRITABLE_EXTENSIONS = (".exr", ".png", ".tif", ".tiff")
+CHANNELS = ("rgb", "gray")  # what a view's image holds: colour, or one gray channel
 _ENCODINGS = ("linear", "srgb")
-_FORMAT_NAMES = {".exr": "EXR", ".png": "PNG", ".tif": "TIFF", ".tiff": "TIFF"}
+_FORMAT_NAMES = {
+    ".exr": "EXR",
+    ".png": "PNG",
+    ".tif": "TIFF",
+    ".tiff": "TIFF",
+    ".jpg": "JPEG",
+    ".jpeg": "JPEG",
+}
 try:
     _LIBC = ctypes.CDLL(None)  # the process's C library, for fflush
 except (OSError, TypeError):  # not on this platform
@@ -70,19 +90,36 @@ def linear_to_srgb(x):
 # --- reading -------------------------------------------------------------------------------
 
 
-def read_image(path, *, encoding: str = "linear", size: tuple[int, int] | None = None):
+def read_image(
+    path,
+    *,
+    encoding: str = "linear",
+    size: tuple[int, int] | None = None,
+    channels: str = "rgb",
+    alpha: bool = False,
+):
     """Read an image file as float32 linear RGB of shape (H, W, 3).
 
     `encoding` is how the file's values are stored ("linear" or "srgb"); `size`, when given,
-    is the (width, height) the caller expects.  Raises InvlightError naming the file.
+    is the (width, height) the caller expects.  `channels` is what the file must hold:
+    "rgb" (colour; a gray file is an error) or "gray" (one channel, returned as three
+    equal ones; a colour file is an error).  With `alpha=True` a file that has an alpha
+    channel gives (H, W, 4), the fourth channel its alpha in [0, 1] as stored (linear
+    whatever the encoding); without one, or with `alpha=False`, (H, W, 3).  Raises
+    InvlightError naming the file.
     """
     path = Path(path)
     ext = _extension(path)
     _check_encoding(path, encoding)
+    if channels not in CHANNELS:
+        raise InvlightError(f"{path}: unknown channels {channels!r}, expected 'rgb' or 'gray'")
     if not path.is_file():
         raise InvlightError(f"{path}: {'is not a file' if path.exists() else 'no such file'}")
     try:
-        image = _read_exr(path) if ext == ".exr" else _read_integer_image(path, ext)
+        if ext == ".exr":
+            image = _read_exr(path, channels)
+        else:
+            image = _from_samples(_read_integer_samples(path, ext), channels)
     except _Unusable as e:
         raise InvlightError(f"{path}: {e}") from None
     except Exception as e:  # decoders fail in many ways (OSError, ValueError, KeyError, ...)
@@ -91,10 +128,41 @@ def read_image(path, *, encoding: str = "linear", size: tuple[int, int] | None =
     height, width = image.shape[:2]
     if size is not None and (width, height) != tuple(size):
         raise InvlightError(f"{path}: is {width}x{height}, the scene says {size[0]}x{size[1]}")
-    return srgb_to_linear(image) if encoding == "srgb" else image
+    rgb = srgb_to_linear(image[..., :3]) if encoding == "srgb" else image[..., :3]
+    if alpha and image.shape[2] == 4:
+        return np.concatenate([rgb, image[..., 3:]], axis=2)
+    return np.ascontiguousarray(rgb)
 
 
-def _read_exr(path: Path) -> np.ndarray:
+def image_bits(path) -> int | None:
+    """Bits per integer sample of an image file (8 or 16), or None for EXR (floats).
+
+    Reads only the header; raises InvlightError naming the file when it cannot.
+    """
+    path = Path(path)
+    ext = _extension(path)
+    if ext == ".exr":
+        return None
+    if ext in JPEG_EXTENSIONS:
+        return 8
+    try:
+        if ext == ".png":
+            with open(path, "rb") as f:
+                head = f.read(25)
+            if not head.startswith(_PNG_SIGNATURE) or len(head) < 25:
+                raise ValueError("no PNG header")
+            return 16 if head[24] == 16 else 8
+        with _quiet_logger("tifffile"), tifffile.TiffFile(path) as tif:
+            bits = tif.pages[0].bitspersample
+        return 16 if bits == 16 else 8
+    except Exception as e:
+        raise InvlightError(f"{path}: cannot read the header ({e})") from e
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _read_exr(path: Path, want: str) -> np.ndarray:
     # separate_channels=True gives R, G and B as 2-D arrays for every file.  The default mode
     # presents them interleaved as one "RGB" array, but refuses files that mix half and float.
     with _library_output() as log:
@@ -103,8 +171,22 @@ def _read_exr(path: Path) -> np.ndarray:
     if not exr.parts:
         raise ValueError(_first_line(log, str(path)) or "no readable image part")
     header, channels = exr.header(), exr.channels()
-    if not {"R", "G", "B"} <= channels.keys():
-        raise _Unusable(f"has channels {sorted(channels)}, expected R, G and B (A is ignored)")
+    names = "RGB"
+    if want == "gray":
+        if "Y" not in channels:
+            raise _Unusable(
+                f"has channels {sorted(channels)}; the scene says gray, which needs a Y channel"
+            )
+        names = "YYY"
+    elif not {"R", "G", "B"} <= channels.keys():
+        hint = (
+            '; a gray image needs "channels": "gray" in its view'
+            if "Y" in channels
+            else ""
+        )
+        raise _Unusable(f"has channels {sorted(channels)}, expected R, G and B{hint}")
+    if "A" in channels:
+        names += "A"
     # Pixels outside a smaller data window would be misplaced against the camera's pixel grid.
     data_window, display_window = header["dataWindow"], header["displayWindow"]
     if not all(np.array_equal(a, b) for a, b in zip(data_window, display_window)):
@@ -112,8 +194,8 @@ def _read_exr(path: Path) -> np.ndarray:
             f"data window {[w.tolist() for w in data_window]} differs from display window "
             f"{[w.tolist() for w in display_window]}; only full-frame images are supported"
         )
-    planes = [channels[name].pixels for name in "RGB"]
-    for name, plane in zip("RGB", planes):
+    planes = [channels[name].pixels for name in names]
+    for name, plane in zip(names, planes):
         if plane.dtype.kind != "f":
             raise _Unusable(f"channel {name} holds {plane.dtype} values, expected half or float")
     image = np.stack(planes, axis=-1).astype(np.float32)
@@ -187,17 +269,16 @@ def _first_line(lines: list[str], prefix: str) -> str:
     return ""
 
 
-def _read_integer_image(path: Path, ext: str) -> np.ndarray:
+def _read_integer_samples(path: Path, ext: str) -> np.ndarray:
+    """The file's samples as stored: (H, W, S) uint8 or uint16, S = 1 to 4."""
     if ext == ".png":
         data = path.read_bytes()
         if not data.startswith(_PNG_SIGNATURE):
             raise ValueError("no PNG signature")
-        if data[24:25] == b"\x10":  # IHDR's bit depth: see _decode_png for why
-            pixels = _decode_png(data)
-        else:
-            with PIL.Image.open(path) as png:
-                # convert() expands gray and palette images, drops alpha, and reads 1-bit ones.
-                pixels = np.asarray(png.convert("RGB"))
+        # libpng expands palette images to RGB(A) and bit depths below 8 to 8.
+        pixels = imagecodecs.png_decode(data)
+    elif ext in JPEG_EXTENSIONS:
+        pixels = imagecodecs.jpeg8_decode(path.read_bytes())
     else:
         with _quiet_logger("tifffile"), tifffile.TiffFile(path) as tif:
             page = tif.pages[0]
@@ -210,8 +291,24 @@ def _read_integer_image(path: Path, ext: str) -> np.ndarray:
         pixels = pixels[..., None]
     if pixels.ndim != 3 or pixels.shape[2] > 4:
         raise _Unusable(f"has shape {pixels.shape}, expected gray, gray+alpha, RGB or RGBA")
-    rgb = pixels[..., [0, 0, 0]] if pixels.shape[2] < 3 else pixels[..., :3]
-    return rgb.astype(np.float32) / np.float32(np.iinfo(pixels.dtype).max)
+    return pixels
+
+
+def _from_samples(pixels: np.ndarray, want: str) -> np.ndarray:
+    """Float32 (H, W, 3) or, with alpha, (H, W, 4) in [0, 1] from integer samples."""
+    samples = pixels.shape[2]
+    gray = samples < 3
+    if gray and want == "rgb":
+        raise _Unusable(
+            f"is a grayscale image ({'gray+alpha' if samples == 2 else 'one channel'}); "
+            'colour (RGB) was expected: if the view is gray, say "channels": "gray" in it'
+        )
+    if not gray and want == "gray":
+        raise _Unusable(f"has {samples} channels (colour); the scene says the view is gray")
+    index = [0, 0, 0] if gray else [0, 1, 2]
+    if samples in (2, 4):  # the last sample is alpha
+        index.append(samples - 1)
+    return pixels[..., index].astype(np.float32) / np.float32(np.iinfo(pixels.dtype).max)
 
 
 # --- writing -------------------------------------------------------------------------------
@@ -226,6 +323,11 @@ def write_image(path, image, *, encoding: str = "linear", bits: int | None = Non
     """
     path = Path(path)
     ext = _extension(path)
+    if ext not in WRITABLE_EXTENSIONS:
+        raise InvlightError(
+            f"{path}: JPEG is read, not written (lossy); write one of "
+            f"{', '.join(WRITABLE_EXTENSIONS)}"
+        )
     _check_encoding(path, encoding)
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3:
@@ -248,7 +350,7 @@ def write_image(path, image, *, encoding: str = "linear", bits: int | None = Non
     dtype = np.uint8 if bits == 8 else np.uint16
     pixels = np.rint(clipped * np.float32(np.iinfo(dtype).max)).astype(dtype)
     if ext == ".png":
-        write_atomically(path, lambda tmp: tmp.write_bytes(_encode_png(pixels)))
+        write_atomically(path, lambda tmp: tmp.write_bytes(imagecodecs.png_encode(pixels)))
     else:
         write_atomically(path, lambda tmp: tifffile.imwrite(tmp, pixels, photometric="rgb"))
 
@@ -293,104 +395,3 @@ def _extension(path: Path) -> str:
 def _check_encoding(path: Path, encoding: str) -> None:
     if encoding not in _ENCODINGS:
         raise InvlightError(f"{path}: unknown encoding {encoding!r}, expected 'linear' or 'srgb'")
-
-
-# --- a minimal PNG codec for 16-bit images ---------------------------------------------------
-# Pillow has no 16-bit RGB mode: it reads such files at 8 bits without a word and cannot
-# write them.  This codec covers the non-interlaced gray, gray+alpha, RGB and RGBA images of
-# the PNG specification at 8 or 16 bits; read_image sends it only the 16-bit ones.
-
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_SAMPLES = {0: 1, 4: 2, 2: 3, 6: 4}  # colour type -> samples per pixel
-
-
-def _png_chunk(kind: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-
-def _encode_png(pixels: np.ndarray) -> bytes:
-    """PNG bytes for a uint8 or uint16 (H, W, 3) array."""
-    height, width, _ = pixels.shape
-    depth = 8 * pixels.dtype.itemsize
-    rows = pixels.astype(pixels.dtype.newbyteorder(">")).reshape(height, -1).view(np.uint8)
-    # Filter type 2 ("Up", each byte minus the one above) suits smooth renders and is one
-    # vectorised subtraction; the first row's "above" is zero.
-    up = np.diff(rows, axis=0, prepend=np.zeros((1, rows.shape[1]), np.uint8))
-    filtered = np.concatenate([np.full((height, 1), 2, np.uint8), up], axis=1)
-    ihdr = struct.pack(">IIBBBBB", width, height, depth, 2, 0, 0, 0)
-    return b"".join(
-        [
-            _PNG_SIGNATURE,
-            _png_chunk(b"IHDR", ihdr),
-            _png_chunk(b"IDAT", zlib.compress(filtered.tobytes(), 6)),
-            _png_chunk(b"IEND", b""),
-        ]
-    )
-
-
-def _png_chunks(data: bytes):
-    pos = len(_PNG_SIGNATURE)
-    while pos + 12 <= len(data):
-        (length,) = struct.unpack_from(">I", data, pos)
-        kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + length]
-        crc = data[pos + 8 + length : pos + 12 + length]
-        if len(crc) < 4 or zlib.crc32(kind + body) != int.from_bytes(crc, "big"):
-            raise ValueError(f"{kind.decode('latin-1')} chunk cut short or damaged")
-        if kind == b"IEND":
-            return
-        yield kind, body
-        pos += 12 + length
-    raise ValueError("file ends before its IEND chunk")
-
-
-def _decode_png(data: bytes) -> np.ndarray:
-    """The (H, W, samples) uint8 or uint16 array of a PNG file's bytes."""
-    chunks = list(_png_chunks(data))
-    if not chunks or chunks[0][0] != b"IHDR":
-        raise ValueError("no IHDR chunk first")
-    width, height, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", chunks[0][1])
-    if depth not in (8, 16) or colour not in _PNG_SAMPLES or interlace:
-        raise _Unusable(
-            f"is a {depth}-bit PNG of colour type {colour}{', interlaced' if interlace else ''}; "
-            "16-bit PNGs must be non-interlaced gray, gray+alpha, RGB or RGBA"
-        )
-    samples = _PNG_SAMPLES[colour]
-    bpp = samples * depth // 8  # bytes per pixel: the filters' "left" distance
-    raw = zlib.decompress(b"".join(body for kind, body in chunks if kind == b"IDAT"))
-    if len(raw) != height * (1 + width * bpp):
-        raise ValueError(f"pixel data holds {len(raw)} bytes, the header implies a different size")
-    lines = np.frombuffer(raw, np.uint8).reshape(height, 1 + width * bpp)
-    out = np.zeros((height + 1, width * bpp), np.uint8)  # row 0: the zeros above the image
-    for y, (kind, line) in enumerate(zip(lines[:, 0], lines[:, 1:]), start=1):
-        above = out[y - 1]
-        if kind == 0:
-            out[y] = line
-        elif kind == 1:  # Sub: a running sum along each byte of the pixel, mod 256
-            out[y] = np.cumsum(line.reshape(width, bpp), axis=0, dtype=np.uint8).ravel()
-        elif kind == 2:
-            out[y] = line + above
-        elif kind in (3, 4):
-            out[y] = _unfilter_sequential(kind, line, above, bpp)
-        else:
-            raise ValueError(f"row {y - 1} has unknown filter type {kind}")
-    dtype = np.dtype(">u2") if depth == 16 else np.dtype(np.uint8)
-    pixels = out[1:].view(dtype).reshape(height, width, samples)
-    return pixels.astype(pixels.dtype.newbyteorder("="))
-
-
-def _unfilter_sequential(kind: int, line: np.ndarray, above: np.ndarray, bpp: int) -> np.ndarray:
-    # Average (3) and Paeth (4) predict each byte from the decoded byte to its left, which
-    # rules out vectorising along the row; plain ints on a bytearray are the fastest way left.
-    # The first pixel has no left neighbour (a = c = 0), so Paeth predicts b and Average b/2.
-    cur, up = bytearray(line.tobytes()), above.tobytes()
-    for i in range(bpp):
-        cur[i] = (cur[i] + (up[i] >> 1 if kind == 3 else up[i])) & 0xFF
-    if kind == 3:
-        for i in range(bpp, len(cur)):
-            cur[i] = (cur[i] + ((cur[i - bpp] + up[i]) >> 1)) & 0xFF
-    else:
-        for i in range(bpp, len(cur)):
-            a, b, c = cur[i - bpp], up[i], up[i - bpp]
-            pa, pb, pc = abs(b - c), abs(a - c), abs(a + b - 2 * c)
-            cur[i] = (cur[i] + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 0xFF
-    return np.frombuffer(cur, np.uint8)

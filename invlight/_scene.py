@@ -22,9 +22,16 @@ from typing import NoReturn
 import numpy as np
 import trimesh
 
-from ._camera import check_matrix
+from ._camera import check_matrix, check_rotation
 from ._errors import InvlightError
-from ._image import _ENCODINGS, IMAGE_EXTENSIONS, read_image, write_atomically
+from ._image import (
+    _ENCODINGS,
+    CHANNELS,
+    IMAGE_EXTENSIONS,
+    JPEG_EXTENSIONS,
+    read_image,
+    write_atomically,
+)
 from ._records import MAX_MAGNITUDE, Light, LightModel, Material
 
 __all__ = [
@@ -88,7 +95,8 @@ _LIGHT_MODEL_FLAGS = ("local_viewer", "clamp", "orthographic_unattenuated")
 @dataclasses.dataclass(frozen=True, eq=False)
 class View:
     """One image and its camera.  `image` is relative to the scene's folder; `view` maps
-    world to eye space and `projection` is an OpenGL clip matrix, both (4, 4) row-major."""
+    world to eye space and `projection` is an OpenGL clip matrix, both (4, 4) row-major.
+    `channels` is "rgb" (colour) or "gray" (the file holds one gray channel)."""
 
     image: str
     width: int
@@ -96,6 +104,7 @@ class View:
     view: np.ndarray
     projection: np.ndarray
     encoding: str = "linear"
+    channels: str = "rgb"
 
     def __post_init__(self):
         for name in ("view", "projection"):
@@ -414,20 +423,28 @@ def _views(r: _Reader) -> tuple[View, ...]:
 
 def _view(r: _Reader) -> View:
     f = r.fields(
-        required=("image", "width", "height", "view", "projection"), optional=("encoding",)
+        required=("image", "width", "height", "view", "projection"),
+        optional=("encoding", "channels"),
     )
     view = f["view"].matrix()
     # Lights and normals move to eye space with this matrix, as with GL's modelview; a
     # projective bottom row would make "eye space" meaningless for lighting.
     if not np.allclose(view[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=1e-12):
         f["view"].fail(f"bottom row must be [0, 0, 0, 1] (an affine map); got {view[3].tolist()}")
+    # A camera's world-to-eye map is a rotation and a translation: a reflection, scale or
+    # shear is a convention mistake (flipped axes, a negated or camera-to-world matrix).
+    check_rotation(view, f["view"].where)
+    image = f["image"].relative_path(IMAGE_EXTENSIONS)
+    # JPEG files are sRGB unless the view says otherwise; every other format is linear.
+    default = "srgb" if PurePath(image).suffix.lower() in JPEG_EXTENSIONS else "linear"
     return View(
-        image=f["image"].relative_path(IMAGE_EXTENSIONS),
+        image=image,
         width=f["width"].integer(1, MAX_IMAGE_SIDE),
         height=f["height"].integer(1, MAX_IMAGE_SIDE),
         view=view,
         projection=f["projection"].matrix(),
-        encoding=f["encoding"].string(_ENCODINGS) if "encoding" in f else "linear",
+        encoding=f["encoding"].string(_ENCODINGS) if "encoding" in f else default,
+        channels=f["channels"].string(CHANNELS) if "channels" in f else "rgb",
     )
 
 
@@ -613,7 +630,7 @@ def _floats(x):
 
 
 def _view_dict(v: View) -> dict:
-    return {
+    d = {
         "image": v.image,
         "width": int(v.width),
         "height": int(v.height),
@@ -621,6 +638,9 @@ def _view_dict(v: View) -> dict:
         "projection": _floats(v.projection),
         "encoding": v.encoding,
     }
+    if v.channels != "rgb":
+        d["channels"] = v.channels
+    return d
 
 
 def save_scene(scene: Scene, path, *, write_mesh: bool = True) -> None:
@@ -686,9 +706,19 @@ def _to_json(value, indent: str = "") -> str:
 # --- images --------------------------------------------------------------------------------
 
 
-def load_images(scene: Scene) -> list[np.ndarray]:
-    """Each view's image as float32 linear RGB (H, W, 3), its size checked against the view."""
+def load_images(scene: Scene, *, alpha: bool = True) -> list[np.ndarray]:
+    """Each view's image as float32 linear RGB (H, W, 3), its size checked against the view.
+
+    With `alpha` (the default) an image whose file has an alpha channel is RGBA (H, W, 4):
+    alpha is its coverage mask, and a fit leaves out the pixels whose alpha is 0.
+    """
     return [
-        read_image(scene.image_path(i), encoding=v.encoding, size=(v.width, v.height))
+        read_image(
+            scene.image_path(i),
+            encoding=v.encoding,
+            size=(v.width, v.height),
+            channels=v.channels,
+            alpha=alpha,
+        )
         for i, v in enumerate(scene.views)
     ]

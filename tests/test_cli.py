@@ -246,7 +246,7 @@ _FIELD_CASES = {
     "absolute mesh": (_set("mesh", "/etc/mesh.ply"), ["mesh", "relative"]),
     "missing mesh": (_set("mesh", "other.ply"), ["mesh", "other.ply", "no such file"]),
     "mesh a folder": (_set("mesh", "images"), ["mesh", "not a file"]),
-    "image extension": (_set("views.0.image", "images/000.jpg"), ["views[0].image", ".exr"]),
+    "image extension": (_set("views.0.image", "images/000.bmp"), ["views[0].image", ".exr"]),
     "missing image": (_set("views.1.image", "images/009.exr"), ["images/009.exr", "no such file"]),
     "size differs": (
         lambda d: d["views"][0].update(width=32),

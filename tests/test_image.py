@@ -13,7 +13,6 @@ import tifffile
 from invlight import _image
 from invlight._errors import InvlightError
 from invlight._image import (
-    IMAGE_EXTENSIONS,
     linear_to_srgb,
     read_image,
     srgb_to_linear,
@@ -149,29 +148,113 @@ def test_16_bit_png_from_other_encoders_with_every_filter_type(tmp_path, channel
     samples = rng.integers(0, 65536, size=(10, 7, channels)).astype(np.uint16)
     path = tmp_path / "other.png"
     path.write_bytes(_png16(samples, filters=[0, 1, 2, 3, 4, 4, 3, 2, 1, 0]))
-    gray_or_rgb = samples[..., [0, 0, 0]] if channels < 3 else samples[..., :3]
-    np.testing.assert_array_equal(read_image(path), gray_or_rgb / np.float32(65535))
+    gray = channels < 3
+    expected = samples[..., [0, 0, 0]] if gray else samples[..., :3]
+    back = read_image(path, channels="gray" if gray else "rgb")
+    np.testing.assert_array_equal(back, expected / np.float32(65535))
+    if channels in (2, 4):
+        with_alpha = read_image(path, channels="gray" if gray else "rgb", alpha=True)
+        np.testing.assert_array_equal(with_alpha[..., 3], samples[..., -1] / np.float32(65535))
 
 
 @pytest.mark.parametrize("mode", ["L", "I;16"])
-def test_gray_png_expands_to_three_equal_channels(tmp_path, mode):
+def test_gray_png_is_an_error_unless_the_view_says_gray(tmp_path, mode):
     maximum = 255 if mode == "L" else 65535
     gray = np.arange(20, dtype=np.uint16).reshape(4, 5) * (maximum // 19)
     path = tmp_path / "gray.png"
     PIL.Image.fromarray(gray.astype(np.uint8 if mode == "L" else np.uint16)).save(path)
-    back = read_image(path)
+    with pytest.raises(InvlightError, match=r"gray.png: is a grayscale image.*\"channels\""):
+        read_image(path)
+    back = read_image(path, channels="gray")
     assert back.shape == (4, 5, 3)
     for c in range(3):
         np.testing.assert_allclose(back[..., c], gray / maximum, atol=1e-7)
 
 
-def test_rgba_png_drops_alpha(tmp_path):
+def test_colour_file_for_a_gray_view_is_an_error(tmp_path):
+    write_image(tmp_path / "c.png", _ramp())
+    with pytest.raises(InvlightError, match="c.png: has 3 channels.*gray"):
+        read_image(tmp_path / "c.png", channels="gray")
+
+
+def test_gray_exr_needs_channels_gray(tmp_path):
+    path = tmp_path / "luma.exr"
+    luma = np.ascontiguousarray(_ramp()[..., 0])
+    _exr(path, {"Y": luma})
+    with pytest.raises(InvlightError, match="luma.exr: has channels \\['Y'\\].*gray"):
+        read_image(path)
+    np.testing.assert_array_equal(read_image(path, channels="gray")[..., 2], luma)
+
+
+def test_rgba_png_gives_alpha_when_asked(tmp_path):
     rgba = np.zeros((3, 4, 4), np.uint8)
     rgba[..., 0], rgba[..., 3] = 255, 7
+    rgba[0, 0, 3] = 0
     path = tmp_path / "rgba.png"
     PIL.Image.fromarray(rgba).save(path)
+    assert read_image(path).shape == (3, 4, 3)
     np.testing.assert_array_equal(read_image(path)[..., 0], 1.0)
     np.testing.assert_array_equal(read_image(path)[..., 1:], 0.0)
+    back = read_image(path, alpha=True, encoding="srgb")
+    assert back.shape == (3, 4, 4)
+    np.testing.assert_allclose(back[1:, :, 3], 7 / 255)  # alpha is never sRGB-decoded
+    assert back[0, 0, 3] == 0.0
+    # A file without alpha stays RGB.
+    write_image(tmp_path / "rgb.png", _ramp())
+    assert read_image(tmp_path / "rgb.png", alpha=True).shape == (6, 9, 3)
+
+
+def test_exr_alpha_is_read_when_asked(tmp_path):
+    path = tmp_path / "a.exr"
+    alpha = np.linspace(0, 1, 54, dtype=np.float32).reshape(6, 9)
+    image = _ramp()
+    planes = {c: np.ascontiguousarray(image[..., k]) for k, c in enumerate("RGB")}
+    _exr(path, {**planes, "A": alpha})
+    back = read_image(path, alpha=True)
+    np.testing.assert_array_equal(back[..., :3], image)
+    np.testing.assert_array_equal(back[..., 3], alpha)
+
+
+def test_rgba_tiff_gives_alpha(tmp_path):
+    rgba = (np.arange(6 * 9 * 4).reshape(6, 9, 4) * 300).astype(np.uint16)
+    tifffile.imwrite(tmp_path / "a.tif", rgba, photometric="rgb", extrasamples=["unassalpha"])
+    back = read_image(tmp_path / "a.tif", alpha=True)
+    np.testing.assert_array_equal(back[..., 3], rgba[..., 3] / np.float32(65535))
+
+
+@pytest.mark.parametrize("mode", ["RGB", "L"])
+def test_jpeg_is_read_as_8_bit(tmp_path, mode):
+    rng = np.random.default_rng(0)
+    # A smooth image: JPEG's loss stays within a few codes.
+    codes = np.clip(np.linspace(20, 230, 32)[None, :, None] + 0 * rng.random((32, 32, 3)), 0, 255)
+    codes = codes.astype(np.uint8)
+    path = tmp_path / "photo.jpg"
+    image = PIL.Image.fromarray(codes if mode == "RGB" else codes[..., 0])
+    image.save(path, quality=95)
+    if mode == "L":
+        with pytest.raises(InvlightError, match="photo.jpg: is a grayscale image"):
+            read_image(path)
+    back = read_image(path, channels="gray" if mode == "L" else "rgb")
+    assert back.shape == (32, 32, 3) and back.dtype == np.float32
+    np.testing.assert_allclose(back, codes / 255.0, atol=4 / 255)
+    assert _image.image_bits(path) == 8
+
+
+def test_jpeg_is_not_written(tmp_path):
+    with pytest.raises(InvlightError, match="a.jpg: JPEG is read, not written"):
+        write_image(tmp_path / "a.jpg", _ramp())
+
+
+@pytest.mark.parametrize(
+    "name, bits", [("a.png", 8), ("b.png", 16), ("c.tiff", 8), ("d.tif", 16), ("e.exr", None)]
+)
+def test_round_trip_and_bit_depth(tmp_path, name, bits):
+    image = _ramp(hi=1.0)
+    write_image(tmp_path / name, image, bits=bits)
+    back = read_image(tmp_path / name)
+    step = 1.0 / (2**bits - 1) if bits else 0.0
+    np.testing.assert_allclose(back, image, atol=step / 2 + 1e-7, rtol=0)
+    assert _image.image_bits(tmp_path / name) == bits
 
 
 def test_planar_tiff_is_read_as_rows_columns_channels(tmp_path):
@@ -261,13 +344,14 @@ def _bad_files(tmp_path):
             "corrupt or unsupported EXR",
         ),
         ("garbage.tif", lambda p: p.write_bytes(b"\0" * 100), "corrupt or unsupported TIFF"),
-        ("image.jpg", lambda p: p.write_bytes(b""), "unsupported extension '.jpg'"),
+        ("image.gif", lambda p: p.write_bytes(b""), "unsupported extension '.gif'"),
+        ("image.jpg", lambda p: p.write_bytes(b"\xff\xd8 no"), "corrupt or unsupported JPEG"),
         ("nan.exr", lambda p: _exr(p, {"RGB": nan_image}), "1 NaN or infinite values"),
         ("luma.exr", lambda p: _exr(p, {"Y": _ramp()[..., 0]}), "has channels ['Y']"),
     ]
 
 
-@pytest.mark.parametrize("case", range(7))
+@pytest.mark.parametrize("case", range(8))
 def test_bad_input_files_raise_errors_naming_the_file(tmp_path, case):
     name, make, words = _bad_files(tmp_path)[case]
     path = tmp_path / name
@@ -332,7 +416,7 @@ def test_unwritable_images_are_refused(tmp_path, image, words):
 # --- atomic writes -------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("ext", IMAGE_EXTENSIONS)
+@pytest.mark.parametrize("ext", _image.WRITABLE_EXTENSIONS)
 def test_write_creates_folders_and_leaves_no_temporary_file(tmp_path, ext):
     path = tmp_path / "set" / "images" / f"000{ext}"
     write_image(path, _ramp())

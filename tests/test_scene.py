@@ -247,7 +247,7 @@ def test_save_without_mesh_writes_only_the_json(tmp_path):
 
 def test_save_refuses_a_scene_that_would_not_load_back(tmp_path):
     scene = _scene_in_code()
-    bad_view = View("images/x.jpg", 8, 8, np.eye(4), np.eye(4))
+    bad_view = View("images/x.gif", 8, 8, np.eye(4), np.eye(4))
     with pytest.raises(InvlightError, match=r"views\[0\]\.image: .*\.exr"):
         save_scene(scene.replace(views=(bad_view,)), tmp_path / "scene.json")
     with pytest.raises(InvlightError, match="PLY"):
@@ -576,9 +576,9 @@ BROKEN = [
         id="windows-image",
     ),
     pytest.param(
-        _set("views", 1, "image", "images/001.jpg"),
-        ["views[1].image: must name a .exr, .png, .tif, .tiff file", "001.jpg"],
-        id="image-jpg",
+        _set("views", 1, "image", "images/001.bmp"),
+        ["views[1].image: must name a .exr, .png, .tif, .tiff, .jpg, .jpeg file", "001.bmp"],
+        id="image-bmp",
     ),
     pytest.param(_set("views", 1, "image", ""), ["views[1].image", "file name"], id="image-empty"),
     pytest.param(_set("views", 1, "image", "a\0.png"), ["views[1].image"], id="image-nul"),
