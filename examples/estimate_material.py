@@ -11,19 +11,16 @@ import sys
 
 import data_synth
 import fitters
-from fitters._params import group_value
 
 preset = sys.argv[1] if len(sys.argv) > 1 else "spot_sphere"
 synthetic = data_synth.make(preset, size=(64, 64), views=4, seed=0, noise="gaussian:0.002")
-result = fitters.fit(synthetic.scene, list(synthetic.images), progress=True)
+result = fitters.fit(synthetic.scene, list(synthetic.images))
+st = result.stats
 
-print(f"\n{preset}: {result.stats['status']} in {result.stats['steps']} steps, "
-      f"{result.stats['seconds']:.1f} s, rmse {result.stats['rmse']:.2e}")
+print(f"{preset}: {st.status.message} in {st.steps} steps, {st.seconds:.1f} s, rmse {st.rmse:.2e}")
 print(f"{'parameter':28s} {'true':>10s} {'start':>10s} {'fitted':>10s} {'stderr':>9s}")
 for p in result.parameters:
-    group, _, index = p["name"].partition("[")
-    true = group_value(synthetic.truth, group)
-    true = float(true if true.ndim == 0 else true[int(index[:-1])])
+    true = fitters.Parameter.named(p["name"]).get(synthetic.truth)
     stderr = "n/a" if p["stderr"] is None else f"{p['stderr']:.1e}"
     note = "" if p["identifiable"] else "  (not identifiable)"
     print(f"{p['name']:28s} {true:10.4f} {p['start']:10.4f} {p['value']:10.4f} {stderr:>9s}{note}")

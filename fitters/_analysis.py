@@ -15,10 +15,29 @@ no effect on any pixel (a specular exponent where no highlight is seen).
 from __future__ import annotations
 
 import dataclasses
+import math
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
+from ._params import jacobian_blocks
+from ._solvers import jacobian
+
+__all__ = [
+    "Analysis",
+    "Degeneracy",
+    "analyse",
+    "covariance",
+    "find_gauges",
+    "information_criteria",
+    "value_gram",
+]
+
 GAUGE_TOL = 1e-7
+# Residuals below this rms are float precision, not signal: the information criteria floor
+# RSS at m RSS_FLOOR^2, so that noise-free fits of equally good models tie.
+RSS_FLOOR = 1e-7
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,3 +124,99 @@ def covariance(G: np.ndarray, rss: float, m: int) -> tuple[np.ndarray, float]:
     inv = np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0)
     cov = (vt.T * inv) @ vt / np.outer(norms, norms)
     return sigma2 * cov, sigma2
+
+
+def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
+    """(AIC, BIC) = (m ln(RSS/m) + 2n, m ln(RSS/m) + n ln m) of a least-squares fit of n
+    parameters to m residuals, RSS floored at m RSS_FLOOR^2.  The one definition: FIT.json's
+    and model selection's."""
+    m = max(int(m), 1)
+    fit = m * math.log(max(float(rss), m * RSS_FLOOR**2) / m)
+    return fit + 2 * n, fit + n * math.log(m)
+
+
+@eqx.filter_jit
+def value_gram(residuals, values, problem, smoothing):
+    """(JᵀJ and Jᵀr at spot edge `smoothing`, the exact edge's sum of squared residuals,
+    their number) of `residuals` (a Residuals) at `values`."""
+    rs, J = jacobian(
+        lambda v: residuals(v, problem, smoothing), values, jacobian_blocks(residuals.params)
+    )
+    r = residuals(values, problem, jnp.zeros_like(smoothing))
+    return J.T @ J, J.T @ rs, r @ r, r.size
+
+
+@eqx.filter_jit
+def value_rss(residuals, values, problem):
+    """The sum of squared residuals at `values` (GL's exact edge)."""
+    r = residuals(values, problem, None)
+    return r @ r
+
+
+def gauge_warning(g: Degeneracy, names, starts, held_now: bool = True) -> str:
+    """The warning for gauge g; `starts` are the parameters' scene values."""
+    members = ", ".join(names[i] for i in g.members)
+    if len(g.members) == len(g.held):
+        what = f"{members}: no effect on the images"
+    else:
+        k = len(g.members) - len(g.held)
+        what = f"{members}: the images determine only {k} combination{'s' * (k > 1)} of these"
+    if not held_now:
+        return f"{what} (at the solution); their values are not measured"
+    held = ", ".join(f"{names[i]} = {starts[i]:g}" for i in g.held)
+    return f"{what}; held at their scene values: {held}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Analysis:
+    """What the images say about the fitted values (float64, every covered pixel)."""
+
+    stderr: np.ndarray  # per free scalar; NaN where not measured
+    correlation: np.ndarray  # (n, n) over every free scalar; NaN rows for held ones
+    undetermined: frozenset[int]  # members of a gauge found at the solution
+    warnings: tuple[str, ...]
+    rss: float  # the sum of squared residuals (GL's exact edge)
+    m: int  # their number
+    reduced_chi2: float  # rss / (m - n)
+
+
+def analyse(residuals, values, problem, active, smoothing, resolution, names) -> Analysis:
+    """Standard errors, correlations and gauges at `values` (every free scalar's value)
+    of the `active` scalars.
+
+    The analysis is in the parameters' own units (not the transformed ones, whose
+    derivative vanishes on a bound).  The Jacobian is taken at the narrowest smoothed
+    spot edge `smoothing`: at GL's exact edge the cutoff's column is zero, though the
+    images do determine it (to about `resolution`, the plateau of its search, degrees).
+    """
+    params = residuals.params
+    v = jnp.asarray(values)
+    G, _, rss, m = value_gram(residuals, v, problem, jnp.asarray(smoothing))
+    G = np.asarray(G)
+    cut = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
+    if cut:
+        # Everything but the cutoffs on GL's exact edge: the smoothed edge's tails light
+        # pixels that no light reaches, and would make a colour seen nowhere look measured.
+        G_exact = np.array(value_gram(residuals, v, problem, jnp.asarray(0.0))[0])
+        G_exact[cut, :], G_exact[:, cut] = G[cut, :], G[:, cut]
+        G = G_exact
+    active = list(active)
+    G, rss, m = G[np.ix_(active, active)], float(rss), int(m)
+    # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
+    undetermined, warnings = set(), []
+    for g in find_gauges(G, [names[i] for i in active]):
+        g = Degeneracy(tuple(active[i] for i in g.members), tuple(active[i] for i in g.held))
+        undetermined |= set(g.members)
+        warnings.append(gauge_warning(g, names, None, held_now=False))
+    cov, sigma2 = covariance(G, rss, m)
+    n = len(params)
+    stderr = np.full(n, np.nan)
+    stderr[active] = np.sqrt(np.maximum(np.diag(cov), 0))
+    # A cutoff is known no better than the plateau of its search (uniform: width / sqrt 12).
+    stderr = np.maximum(stderr, resolution / math.sqrt(12))
+    sd = np.sqrt(np.maximum(np.diag(cov), 0))
+    correlation = np.full((n, n), np.nan)
+    correlation[np.ix_(active, active)] = cov / np.outer(
+        np.where(sd > 0, sd, 1), np.where(sd > 0, sd, 1)
+    )
+    return Analysis(stderr, correlation, frozenset(undetermined), tuple(warnings), rss, m, sigma2)

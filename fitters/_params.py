@@ -1,8 +1,10 @@
 """Free parameters: one flat vector of unconstrained numbers <-> the scene's records.
 
-Each free scalar is named as in FIT.json (`lights.0.attenuation[1]`, `material.shininess`)
-and fitted through a smooth transform of GL's range, lmfit-style, so the solver never sees
-a bound and the ends of each range are reached at finite values:
+Each free scalar is a `Parameter`, named as in FIT.json (`lights.0.attenuation[1]`,
+`material.shininess`), which owns everything about itself: where it lives in the scene
+(`get`, `with_value`), GL's range, and the smooth transform of that range it is fitted
+through, lmfit-style, so the solver never sees a bound and the ends of each range are
+reached at finite values:
 
 - one-sided (colours, attenuation >= 0):  v = lo + (sqrt(u^2 + 1) - 1)
 - two-sided (shininess, exponent in [0, 128]; cutoff in [0, 90]):  v = lo + (hi - lo)(1 + sin u)/2
@@ -13,34 +15,78 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from invlight import InvlightError
-from invlight._scene import FREE_FIELDS, check_free
+from invlight import FREE_FIELDS, NO_SPOT, RANGES, InvlightError, check_free
 
-__all__ = ["Parameter", "expand", "records", "to_unconstrained", "to_value"]
+__all__ = [
+    "COLOUR_FIELDS",
+    "Parameter",
+    "all_groups",
+    "free_parameters",
+    "jacobian_blocks",
+    "records",
+    "with_values",
+]
 
-_BOUNDS = {
-    "shininess": (0.0, 128.0),
-    "spot_exponent": (0.0, 128.0),
-    "spot_cutoff": (0.0, 90.0),
-    "position": (-math.inf, math.inf),
-    "spot_direction": (-math.inf, math.inf),
-}
+COLOUR_FIELDS = ("ambient", "diffuse", "specular", "emission")
+# A parameter's name: its group ("material.diffuse", "lights.0.attenuation",
+# "light_model.ambient"), then a component index for a vector field.
+_NAME = re.compile(
+    r"(?P<group>(?P<kind>material|light_model|lights)(\.(?P<light>\d+))?"
+    r"\.(?P<field>[a-z_]+))(\[(?P<index>\d+)\])?"
+)
+
+
+def parse_name(name: str) -> tuple[str, int | None, str, int | None]:
+    """(record kind, light index or None, field, component or None) of a parameter or
+    group name: the one place a name is taken apart."""
+    m = _NAME.fullmatch(name)
+    if m is None:
+        raise InvlightError(f"parameter name {name!r}: expected e.g. lights.0.attenuation[1]")
+    light, index = m["light"], m["index"]
+    return (
+        m["kind"],
+        None if light is None else int(light),
+        m["field"],
+        (None if index is None else int(index)),
+    )
+
+
+def _record(scene, kind: str, light: int | None):
+    if kind == "material":
+        return scene.material
+    if kind == "light_model":
+        return scene.light_model
+    return scene.lights[light]
+
+
+def group_value(scene, group: str) -> np.ndarray:
+    """The value of a group (a field of a record) in `scene`, float64."""
+    kind, light, field, _ = parse_name(group)
+    return np.asarray(getattr(_record(scene, kind, light), field), np.float64)
 
 
 @dataclasses.dataclass(frozen=True)
 class Parameter:
-    """One free scalar: where it lives in the scene and its range."""
+    """One free scalar: where it lives in the scene, GL's range and its transform."""
 
     group: str  # "material.diffuse", "lights.0.attenuation", "light_model.ambient"
     index: int | None  # component of a vector field; None for a scalar field
     lo: float
     hi: float
+
+    @classmethod
+    def named(cls, name: str) -> Parameter:
+        """The parameter called `name` (e.g. "lights.0.attenuation[1]")."""
+        kind, light, field, index = parse_name(name)
+        group = name if index is None else name[: name.index("[")]
+        return cls(group, index, *RANGES.get(field, (0.0, math.inf)))
 
     @property
     def name(self) -> str:
@@ -48,78 +94,71 @@ class Parameter:
 
     @property
     def field(self) -> str:
-        return self.group.rsplit(".", 1)[1]
+        return parse_name(self.group)[2]
 
     @property
     def light(self) -> int | None:
-        parts = self.group.split(".")
-        return int(parts[1]) if parts[0] == "lights" else None
+        return parse_name(self.group)[1]
+
+    # --- in the scene ---
+
+    def get(self, scene) -> float:
+        """Its value in `scene`."""
+        v = group_value(scene, self.group)
+        return float(v if self.index is None else v[self.index])
+
+    def with_value(self, scene, v: float):
+        """`scene` with this parameter set to v."""
+        return with_values(scene, [self], [v])
+
+    # --- the transform ---
+
+    def to_value(self, u):
+        """The value at unconstrained u (NumPy in, NumPy out; JAX in, JAX out)."""
+        xp = jnp if isinstance(u, jax.Array) else np
+        if self.lo == -math.inf:
+            return u
+        if self.hi == math.inf:
+            return self.lo + (xp.sqrt(u * u + 1) - 1)
+        return self.lo + (self.hi - self.lo) * (1 + xp.sin(u)) / 2
+
+    def dvalue_du(self, u: float) -> float:
+        """d to_value / du at u."""
+        if self.lo == -math.inf:
+            return 1.0
+        if self.hi == math.inf:
+            return u / math.sqrt(u * u + 1)
+        return (self.hi - self.lo) * math.cos(u) / 2
+
+    def to_unconstrained(self, v: float, nudge: bool = True) -> float:
+        """The u whose value is v.  With `nudge` (for starts), a value on a bound is moved
+        1e-3 of the way in: there the transform is flat and a solver could not leave it."""
+        if self.lo == -math.inf:
+            return float(v)
+        if self.hi == math.inf:
+            s = float(v) - self.lo
+            s = max(s, 1e-3) if nudge else max(s, 0.0)
+            return math.sqrt((s + 1) ** 2 - 1)
+        t = (float(v) - self.lo) / (self.hi - self.lo)
+        t = min(max(t, 1e-3), 1 - 1e-3) if nudge else min(max(t, 0.0), 1.0)
+        return math.asin(2 * t - 1)
 
 
-def _record(scene, group: str):
-    parts = group.split(".")
-    if parts[0] == "material":
-        return scene.material
-    if parts[0] == "light_model":
-        return scene.light_model
-    return scene.lights[int(parts[1])]
-
-
-def group_value(scene, group: str) -> np.ndarray:
-    return np.asarray(getattr(_record(scene, group), group.rsplit(".", 1)[1]), np.float64)
-
-
-def expand(scene, groups) -> list[Parameter]:
-    """The free scalars of `groups` (names from scene.json's `free`), in order."""
-    groups = check_free(groups, len(scene.lights))
+def free_parameters(scene, groups=None, hold=()) -> list[Parameter]:
+    """The free scalars of `groups` (names as in scene.json's `free`; default the scene's
+    own), in order, without the single scalars named in `hold`."""
+    groups = check_free(scene.free if groups is None else groups, len(scene.lights))
     out = []
     for group in groups:
-        field = group.rsplit(".", 1)[1]
-        lo, hi = _BOUNDS.get(field, (0.0, math.inf))
         value = group_value(scene, group)
-        if field == "spot_cutoff" and float(value) == 180.0:
+        if parse_name(group)[2] == "spot_cutoff" and float(value) == NO_SPOT:
             raise InvlightError(
                 f"free: {group} is 180 (not a spotlight); give a starting cutoff in [0, 90] "
                 "to fit it"
             )
-        indices = [None] if value.ndim == 0 else range(value.size)
-        out += [Parameter(group, i, lo, hi) for i in indices]
+        names = [group] if value.ndim == 0 else [f"{group}[{i}]" for i in range(value.size)]
+        out += [Parameter.named(n) for n in names if n not in set(hold)]
     return out
-
-
-COLOUR_FIELDS = ("ambient", "diffuse", "specular", "emission")
-
-
-def to_value(u, p: Parameter):
-    """The parameter's value at unconstrained u (NumPy in, NumPy out; JAX in, JAX out)."""
-    xp = jnp if isinstance(u, jax.Array) else np
-    if p.lo == -math.inf:
-        return u
-    if p.hi == math.inf:
-        return p.lo + (xp.sqrt(u * u + 1) - 1)
-    return p.lo + (p.hi - p.lo) * (1 + xp.sin(u)) / 2
-
-
-def dvalue_du(u: float, p: Parameter) -> float:
-    """d to_value / du at u."""
-    if p.lo == -math.inf:
-        return 1.0
-    if p.hi == math.inf:
-        return u / math.sqrt(u * u + 1)
-    return (p.hi - p.lo) * math.cos(u) / 2
-
-
-def to_unconstrained(v: float, p: Parameter) -> float:
-    """The u whose value is v.  A value on a bound is moved 1e-3 of the way in: there the
-    transform is flat and a solver could not leave it."""
-    if p.lo == -math.inf:
-        return float(v)
-    if p.hi == math.inf:
-        s = max(float(v) - p.lo, 1e-3)
-        return math.sqrt((s + 1) ** 2 - 1)
-    t = (float(v) - p.lo) / (p.hi - p.lo)
-    t = min(max(t, 1e-3), 1 - 1e-3)
-    return math.asin(2 * t - 1)
 
 
 def records(scene, params: list[Parameter], values):
@@ -139,15 +178,25 @@ def records(scene, params: list[Parameter], values):
             new = base.at[jnp.array([i for i, _ in entries])].set(
                 jnp.stack([v for _, v in entries])
             )
-        kind, field = group.split(".")[0], group.rsplit(".", 1)[1]
+        kind, light, field, _ = parse_name(group)
         if kind == "material":
             material = eqx.tree_at(lambda r: getattr(r, field), material, new)
         elif kind == "light_model":
             model = eqx.tree_at(lambda r: getattr(r, field), model, new)
         else:
-            i = int(group.split(".")[1])
-            lights[i] = eqx.tree_at(lambda r: getattr(r, field), lights[i], new)
+            lights[light] = eqx.tree_at(lambda r: getattr(r, field), lights[light], new)
     return material, lights, model
+
+
+def with_values(scene, params, values):
+    """`scene` with the given parameters set, concretely (NumPy float64)."""
+    material, lights, light_model = records(scene, list(params), jnp.asarray(values, jnp.float64))
+    to_np = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), t)  # noqa: E731
+    return scene.replace(
+        material=to_np(material),
+        lights=tuple(to_np(li) for li in lights),
+        light_model=to_np(light_model),
+    )
 
 
 def jacobian_blocks(params) -> tuple[tuple[int, ...], ...]:
@@ -167,6 +216,6 @@ def all_groups(scene) -> list[str]:
         positional = float(np.asarray(light.position)[3]) != 0
         if positional:
             groups.append(f"lights.{i}.attenuation")
-        if float(np.asarray(light.spot_cutoff)) != 180:
+        if float(np.asarray(light.spot_cutoff)) != NO_SPOT:
             groups += [f"lights.{i}.spot_cutoff", f"lights.{i}.spot_exponent"]
     return groups

@@ -6,22 +6,21 @@ from pathlib import Path
 
 import numpy as np
 
-from invlight._render import render
+from invlight import render
 
 
 def write_report(folder, scene, images, result) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # matplotlib's pyplot-free API: no backend is chosen for the process.
+    from matplotlib.figure import Figure
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    fitted = render(result.scene, mode=result.stats["mode"], dtype=np.float64)
+    fitted = render(result.scene, mode=result.stats.mode, dtype=np.float64)
     for i, (obs, fit) in enumerate(zip(images, fitted)):
         residual = (fit - obs).mean(axis=2)
         scale = max(float(np.abs(residual).max()), 1e-12)
-        fig, axes = plt.subplots(1, 3, figsize=(12, 4.2))
+        fig = Figure(figsize=(12, 4.2))
+        axes = fig.subplots(1, 3)
         for ax, img, title in zip(axes[:2], (obs, fit), ("observed", "fitted")):
             ax.imshow(np.clip(img, 0, 1) ** (1 / 2.2))
             ax.set_title(title)
@@ -32,12 +31,11 @@ def write_report(folder, scene, images, result) -> None:
             ax.set_axis_off()
         fig.tight_layout()
         fig.savefig(folder / f"view_{i:03d}.png", dpi=80)
-        plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.semilogy(np.maximum(result.history, 1e-300))
     ax.set_xlabel("step")
     ax.set_ylabel("cost (half the sum of squared residuals)")
-    ax.set_title(f"{result.stats['solver']}, {result.stats['dtype']}: {result.stats['status']}")
+    ax.set_title(f"{result.stats.solver}, {result.stats.dtype}: {result.stats.status.name}")
     fig.tight_layout()
     fig.savefig(folder / "cost.png", dpi=80)
-    plt.close(fig)

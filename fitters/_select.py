@@ -2,15 +2,12 @@
 
 Each candidate term present in the free set is removed in turn (set to its "absent"
 value and held), the reduced model is refitted, and the two fits are compared by the
-Bayesian information criterion, BIC = m ln(RSS/m) + k ln m.  A term is supported when
-removing it raises the BIC by more than 10 ("very strong" evidence on Kass and Raftery's
-scale).  Residuals below 1e-7 rms are taken as float precision, not signal: RSS is
-floored at m (1e-7)^2, so that noise-free fits of equally good models tie.
+Bayesian information criterion (`information_criteria`: BIC = m ln(RSS/m) + k ln m, RSS
+floored at float precision).  A term is supported when removing it raises the BIC by
+more than 10 ("very strong" evidence on Kass and Raftery's scale).
 """
 
 from __future__ import annotations
-
-import math
 
 import equinox as eqx
 import numpy as np
@@ -26,14 +23,7 @@ TERMS = {
     "k1": ("lights.{i}.attenuation[1]", ()),
     "k2": ("lights.{i}.attenuation[2]", ()),
 }
-RSS_FLOOR = 1e-7
 BIC_THRESHOLD = 10.0
-
-
-def _bic(stats) -> float:
-    m, k = stats["n_residuals"], stats["n_free"]
-    rss = max(stats["chi2"], m * RSS_FLOOR**2)
-    return m * math.log(rss / m) + k * math.log(m)
 
 
 def _without(scene, term: str, i: int):
@@ -61,8 +51,8 @@ def select_terms(scene, images, *, full=None, **options) -> list[dict]:
     supported.  `full` is an existing FitResult of the full model; `options` go to `fit`.
     """
     full = fit(scene, images, **options) if full is None else full
-    free = list(full.stats.get("free", scene.free))
-    bic_full = _bic(full.stats)
+    free = list(full.stats.free)
+    bic_full = full.stats.bic
     rows = []
     candidates = [("specular", None)] if "material.specular" in free else []
     for i in range(len(scene.lights)):
@@ -77,7 +67,7 @@ def select_terms(scene, images, *, full=None, **options) -> list[dict]:
         reduced_free = [g for g in free if g not in drop]
         hold = [TERMS[term][0].format(i=i)] if term in ("k1", "k2") else []
         reduced = fit(reduced_scene, images, free=reduced_free, hold=hold, **options)
-        delta = _bic(reduced.stats) - bic_full
+        delta = reduced.stats.bic - bic_full
         rows.append(
             {"term": term, "light": i, "delta_bic": delta, "supported": delta > BIC_THRESHOLD}
         )

@@ -24,18 +24,19 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
-import optax
 import optimistix as optx
-from optimistix._misc import cauchy_termination, filter_cond
 
 from invlight import InvlightError
 
-__all__ = ["SOLVERS", "HessianForm", "make_solver"]
+__all__ = ["SOLVERS", "TRUST_REGION", "HessianForm", "make_solver"]
 
 SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
+TRUST_REGION = ("lm", "dogleg", "gn")  # the least-squares solvers (HessianForm)
+MINIMISERS = ("bfgs", "adam")  # minimise the cost as a scalar
 
 
-@functools.cache  # one object per configuration: the compiled steps are keyed by it
+# One object per configuration (the compiled steps are keyed by it), a bounded number.
+@functools.lru_cache(maxsize=64)
 def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2):
     """The solver `name` (one of SOLVERS) with the given tolerances."""
     if name == "lm":
@@ -59,6 +60,8 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2
     if name == "bfgs":
         return optx.BFGS(rtol, atol)
     if name == "adam":
+        import optax  # only for this solver: a plain fit does not pay its import
+
         return optx.OptaxMinimiser(optax.adam(learning_rate), rtol, atol)
     raise InvlightError(f"solver: unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
 
@@ -84,6 +87,33 @@ def jacobian(f, y, blocks=None):
         for j, k in enumerate(block):
             columns[k] = Jb[:, j]
     return f([y[k] for k in range(n)]), jnp.stack(columns, axis=1)
+
+
+def _small_change(rtol, atol, norm, y, y_diff, f, f_diff):
+    """Both the step and the cost's change are within atol + rtol of their size (Cauchy
+    termination, as optimistix's own least-squares solvers judge convergence)."""
+    y_small = norm(jnp.abs(y_diff) / (atol + rtol * jnp.abs(y))) < 1
+    f_small = jnp.abs(f_diff) / (atol + rtol * jnp.abs(f)) < 1
+    return y_small & f_small
+
+
+def _cond(pred, true_fun, false_fun, operand):
+    """`jax.lax.cond` over pytrees holding non-array (static) parts, such as lineax
+    operators' tags: only the arrays pass through the cond; the static parts, the same
+    in both branches, are taken from the traced branch."""
+    dynamic, static = eqx.partition(operand, eqx.is_array)
+    static_out = []
+
+    def branch(fun):
+        def run(d):
+            out, out_static = eqx.partition(fun(eqx.combine(d, static)), eqx.is_array)
+            static_out.append(out_static)
+            return out
+
+        return run
+
+    out = jax.lax.cond(pred, branch(true_fun), branch(false_fun), dynamic)
+    return eqx.combine(out, static_out[0])
 
 
 def gauss_newton(fn, y, args):
@@ -156,7 +186,7 @@ class HessianForm(optx.AbstractLeastSquaresSolver):
         def accepted(descent_state):
             f_info = _info(*gauss_newton(fn, state.y_eval, args))
             descent_state = self.descent.query(state.y_eval, f_info, descent_state)
-            terminate = cauchy_termination(
+            terminate = _small_change(
                 self.rtol,
                 self.atol,
                 self.norm,
@@ -170,9 +200,7 @@ class HessianForm(optx.AbstractLeastSquaresSolver):
         def rejected(descent_state):
             return y, state.f_info, descent_state, jnp.array(False)
 
-        y, f_info, descent_state, terminate = filter_cond(
-            accept, accepted, rejected, state.descent_state
-        )
+        y, f_info, descent_state, terminate = _cond(accept, accepted, rejected, state.descent_state)
         y_descent, descent_result = self.descent.step(step_size, descent_state)
         # Also stop when the model promises less than rtol of the cost from the next step
         # (as MINPACK does): at the cost's rounding floor steps are only ever rejected, and

@@ -14,7 +14,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-__all__ = ["MAX_MAGNITUDE", "Material", "Light", "LightModel", "is_concrete"]
+__all__ = ["MAX_MAGNITUDE", "NO_SPOT", "RANGES", "Material", "Light", "LightModel", "is_concrete"]
 
 _GREY02 = (0.2, 0.2, 0.2)
 
@@ -24,6 +24,19 @@ _GREY02 = (0.2, 0.2, 0.2)
 # 1e15 squared is 1e30, which still leaves float32's range (3.4e38) room for sums over
 # millions of pixels.  A larger number in a scene is a typo or a unit mix-up.
 MAX_MAGNITUDE = 1e15
+
+# GL's ranges of the bounded scalar fields (the spot cutoff may also be exactly 180: no
+# spotlight).  Colours and attenuation coefficients are >= 0; positions and directions are
+# unbounded.  The one table: the records check against it and the fitters' transforms
+# map onto it.
+RANGES = {
+    "shininess": (0.0, 128.0),
+    "spot_exponent": (0.0, 128.0),
+    "spot_cutoff": (0.0, 90.0),
+    "position": (-math.inf, math.inf),
+    "spot_direction": (-math.inf, math.inf),
+}
+NO_SPOT = 180.0
 
 
 def is_concrete(x) -> bool:
@@ -74,7 +87,7 @@ class Material(eqx.Module):
     def __check_init__(self):
         for name in ("emission", "ambient", "diffuse", "specular"):
             _colour("Material", name, getattr(self, name))
-        _check("Material", "shininess", self.shininess, (), 0.0, 128.0)
+        _check("Material", "shininess", self.shininess, (), *RANGES["shininess"])
 
 
 class Light(eqx.Module):
@@ -100,12 +113,12 @@ class Light(eqx.Module):
         for name in ("ambient", "diffuse", "specular"):
             _colour("Light", name, getattr(self, name))
         _check("Light", "spot_direction", self.spot_direction, (3,), -math.inf)
-        _check("Light", "spot_exponent", self.spot_exponent, (), 0.0, 128.0)
-        _check("Light", "spot_cutoff", self.spot_cutoff, (), 0.0, 180.0)
+        _check("Light", "spot_exponent", self.spot_exponent, (), *RANGES["spot_exponent"])
+        _check("Light", "spot_cutoff", self.spot_cutoff, (), 0.0, NO_SPOT)
         _check("Light", "attenuation", self.attenuation, (3,))
         if is_concrete(self.spot_cutoff):
             c = float(np.asarray(self.spot_cutoff))
-            if 90.0 < c < 180.0:
+            if RANGES["spot_cutoff"][1] < c < NO_SPOT:
                 raise ValueError(f"`Light.spot_cutoff` must lie in [0, 90] or be 180; got {c}")
         if is_concrete(self.attenuation):
             k = np.asarray(self.attenuation, dtype=np.float64)

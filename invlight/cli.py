@@ -210,6 +210,31 @@ def _progress(what: str, done: int, total: int) -> None:
         sys.stderr.write(f"\r{what} {done}/{total}" + ("\n" if done == total else ""))
 
 
+class _FitProgress:
+    """A fit's progress on stderr, from `fitters.fit`'s callback: a tqdm bar of steps
+    (out of --max-steps) with the stage, the cost and the step's size."""
+
+    def __init__(self, enabled: bool, max_steps: int):
+        self.enabled, self.max_steps, self.bar = enabled, max_steps, None
+
+    def __enter__(self):
+        if self.enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.max_steps, unit="step", file=sys.stderr, leave=False)
+        return self
+
+    def __call__(self, p) -> None:
+        if self.bar is not None:
+            self.bar.set_description_str(p.stage or "fit", refresh=False)
+            self.bar.set_postfix_str(f"cost {p.cost:.6e}, |dz| {p.step_size:.2e}", refresh=False)
+            self.bar.update(p.step - self.bar.n)
+
+    def __exit__(self, *exc_info):
+        if self.bar is not None:
+            self.bar.close()
+
+
 class _CtrlC:
     """Ctrl-C during a fit stops it within a second, with exit code 130.
 
@@ -302,7 +327,8 @@ def _fit(a) -> int:
         free = "auto"
     elif free is not None:  # errors name the option, not the scene's `free`
         free = list(check_free(free, len(scene.lights), "--free"))
-    with _CtrlC():
+    progress = _FitProgress(a.progress or (not a.quiet and sys.stderr.isatty()), a.max_steps)
+    with _CtrlC(), progress:
         result = fitters.fit(
             scene,
             images,
@@ -312,7 +338,7 @@ def _fit(a) -> int:
             mode=a.mode,
             loss=a.loss,
             loss_scale=a.loss_scale,
-            progress=a.progress or (not a.quiet and sys.stderr.isatty()),
+            callback=progress,
             **options,
         )
     out = result.to_json()
@@ -334,12 +360,12 @@ def _fit(a) -> int:
         fitters.write_report(a.report, scene, images, result)
     st = result.stats
     print(
-        f"{st['status']} after {st['steps']} steps in {st['seconds']:.2f} s, "
-        f"rmse {st['rmse']:.3g}; wrote {a.out}"
+        f"{st.status.name} after {st.steps} steps in {st.seconds:.2f} s, "
+        f"rmse {st.rmse:.3g}; wrote {a.out}"
     )
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    if st["status"] == "interrupted":
+    if st.status is fitters.Status.interrupted:
         return EXIT_INTERRUPTED
     return 0 if result.converged else EXIT_NOT_CONVERGED
 

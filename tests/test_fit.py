@@ -9,14 +9,11 @@ import pytest
 
 import data_synth
 import fitters
-from fitters._params import group_value
-from invlight import InvlightError
-from invlight._render import gbuffers
+from invlight import InvlightError, gbuffers
 
 
 def truth(s, name):
-    v = group_value(s.truth, name.split("[")[0])
-    return float(v if v.ndim == 0 else v[int(name.split("[")[1][:-1])])
+    return fitters.Parameter.named(name).get(s.truth)
 
 
 def rel_error(s, p):
@@ -42,7 +39,7 @@ def test_noise_free_round_trip_recovers_every_parameter(spot, dtype, tol):
             assert p["stderr"] < 0.05
         else:
             assert rel_error(spot, p) <= tol, p
-    assert result.stats["rmse"] < (1e-8 if dtype == "float64" else 1e-5)
+    assert result.stats.rmse < (1e-8 if dtype == "float64" else 1e-5)
     fit_json = result.to_json()
     assert fit_json["format"] == "invlight.fit/1"
     assert len(fit_json["parameters"]) == len(result.parameters)
@@ -53,9 +50,9 @@ def test_coarse_to_fine_schedule_reaches_the_full_resolution_answer(spot):
     the answer is the full-resolution one (noise-free: the truth)."""
     result = fitters.fit(spot.scene, list(spot.images), subsample=(0.25, 1.0))
     assert result.converged, result.stats
-    assert result.stats["subsample"] == [0.25, 1.0]
+    assert result.stats.subsample == [0.25, 1.0]
     covered = sum(len(gb.pixel) for gb in gbuffers(spot.scene))
-    assert result.stats["n_residuals"] == 3 * covered  # the analysis: every covered pixel
+    assert result.stats.n_residuals == 3 * covered  # the analysis: every covered pixel
     for p in result.parameters:
         if not p["name"].endswith("spot_cutoff"):
             assert rel_error(spot, p) <= 1e-6, p
@@ -123,7 +120,7 @@ def test_uncertainty_is_calibrated_over_seeds():
         result = fitters.fit(s.scene, noisy, max_steps=100)
         for p in result.parameters:
             inside.append(abs(p["value"] - truth(s, p["name"])) <= 2 * p["stderr"])
-        assert result.stats["reduced_chi2"] == pytest.approx(sigma**2, rel=0.1)
+        assert result.stats.reduced_chi2 == pytest.approx(sigma**2, rel=0.1)
     assert 0.85 <= np.mean(inside) <= 1.0, np.mean(inside)
 
 

@@ -56,7 +56,6 @@ import fitters
 import invlight
 from data_synth._noise import expose
 from data_synth._presets import PRESETS
-from fitters._params import group_value
 from invlight import InvlightError, Light, Material, View, orbit, perspective
 from invlight._records import MAX_MAGNITUDE
 
@@ -520,8 +519,7 @@ def _outcome(name: str, dtype: str):
 
 
 def _truth(scene, name: str) -> float:
-    v = group_value(scene, name.split("[")[0])
-    return float(v if v.ndim == 0 else v[int(name.split("[")[1][:-1])])
+    return fitters.Parameter.named(name).get(scene)
 
 
 def _finite(x) -> bool:
@@ -619,7 +617,7 @@ def test_fit_values(name, dtype):
         else:
             assert abs(v - t) <= TOL[dtype] * (abs(t) or 1.0), (p, t, abs(v - t) / (abs(t) or 1.0))
     if case.expect == "noisy":
-        assert result.stats["reduced_chi2"] == pytest.approx(s.sigma**2, rel=0.2)
+        assert result.stats.reduced_chi2 == pytest.approx(s.sigma**2, rel=0.2)
     assert by_name  # the fit had free parameters
 
 
@@ -630,12 +628,12 @@ def test_fit_status(name, dtype):
     kind, result = _outcome(name, dtype)
     if kind == "error":
         return  # checked by test_fit_values
-    if result.stats["status"] != "converged":
-        assert any(result.stats["status"] in w for w in result.warnings), result.warnings
+    if not result.converged:
+        assert any(result.status.name in w for w in result.warnings), result.warnings
     if case.expect == "unlit":
         assert result.warnings, "a light that reaches no pixel must be reported"
     else:
-        assert result.stats["status"] == "converged", (result.stats["status"], result.warnings)
+        assert result.converged, (result.status, result.warnings)
 
 
 # --- scene.json with huge finite numbers ------------------------------------------------------

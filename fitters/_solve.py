@@ -1,0 +1,391 @@
+"""The solve: the solver's stages from the start to the fitted point.
+
+The solver works in z, where each active scalar's unconstrained value is u = u0 + d z and
+d (from the start) gives every column of the starting Jacobian unit norm: the solver sees
+parameters of one size.  It runs as a Python loop of jitted optimistix steps, so that it
+reports progress and stops cleanly on Ctrl-C with the best point so far.
+
+Stages: with no free spot cutoff, one solve per pixel level (coarse to fine).  A free
+cutoff, whose derivative is zero almost everywhere, is fitted by annealing: the cone's
+edge is a sigmoid whose width shrinks over stages (`SPOT_SCHEDULE`, degrees); then, on
+GL's exact edge, a 1-D search places each cutoff and the rest is refitted with the
+cutoffs held, twice.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._params import Parameter, jacobian_blocks, records
+from ._problem import residuals
+from ._result import Status
+from ._solvers import MINIMISERS, HessianForm, make_solver
+
+__all__ = ["SPOT_SCHEDULE", "Settings", "Solution", "solve"]
+
+SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
+ANNEAL_STEPS = 25  # at most, per annealing stage
+ANNEAL_TOLERANCES = (1e-4, 1e-8)  # each annealing stage only brings the next one close
+STALL = 10  # steps without progress that end a trust-region solve
+SETTLED = 100  # an improving step that moves no value by more than SETTLED * rtol ends it
+CUTOFF_ROUNDS = 2  # search every cutoff, then refit the rest; this many times
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """How to solve: the fit's options, checked."""
+
+    solver: str
+    dtype: str
+    rtol: float
+    atol: float
+    max_steps: int
+    loss: str
+    loss_scale: float
+    learning_rate: float
+    levels: tuple[float, ...]  # pixel fractions, coarse to fine
+
+    @property
+    def jdtype(self):
+        return jnp.float64 if self.dtype == "float64" else jnp.float32
+
+
+class Objective(eqx.Module):
+    """z -> residuals (or half their squared norm, for minimisers)."""
+
+    scene: object = eqx.field(static=True)
+    params: tuple[Parameter, ...] = eqx.field(static=True)
+    loss: str = eqx.field(static=True)
+    loss_scale: float = eqx.field(static=True)
+    spot: bool = eqx.field(static=True)  # whether to pass the annealed spot smoothing
+    scalar: bool = eqx.field(static=True)
+    # Which entries of u the solver moves; the others stay at u0, which is an argument, so
+    # held values (a searched cutoff) change without recompiling.
+    moving: tuple[int, ...] = eqx.field(static=True)
+
+    @property
+    def blocks(self):
+        """The blocks `HessianForm` differentiates z by (indices into z)."""
+        return tuple(
+            tuple(j for j, k in enumerate(self.moving) if k in block)
+            for block in jacobian_blocks(self.params)
+            if any(k in block for k in self.moving)
+        )
+
+    def values(self, z, u0, d):
+        """The parameters' values, one scalar each, from z (an array or a sequence)."""
+        u = [u0[k] for k in range(len(self.params))]
+        for j, k in enumerate(self.moving):
+            u[k] = u[k] + d[j] * z[j]
+        return [p.to_value(u[k]) for k, p in enumerate(self.params)]
+
+    def residuals(self, z, args):
+        problem, u0, d, smoothing = args
+        m, ls, lm = records(self.scene, list(self.params), self.values(z, u0, d))
+        return residuals(
+            m,
+            ls,
+            lm,
+            problem,
+            spot_smoothing=smoothing if self.spot else None,
+            loss=self.loss,
+            loss_scale=self.loss_scale,
+        )
+
+    def __call__(self, z, args):
+        r = self.residuals(z, args)
+        return (0.5 * jnp.sum(r * r) if self.scalar else r), None
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """A stage: the solver run from the current point, moving `objective.moving`."""
+
+    solver: object
+    objective: Objective
+    width: float  # the cone edge's smoothing, degrees (0: GL's exact edge)
+    name: str
+    level: int  # which pixel level's problem
+    limit: float = math.inf  # steps at most
+
+
+@dataclasses.dataclass(frozen=True)
+class Search:
+    """A stage: the grid search of cutoff k on GL's exact edge, the rest held."""
+
+    objective: Objective
+    k: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Solution:
+    u: np.ndarray  # the active scalars' unconstrained values at the end
+    status: Status
+    result: object  # optimistix's RESULTS of the last solve
+    costs: tuple[float, ...]  # after each step
+    step_seconds: tuple[float, ...]
+    seconds: float  # in the solver's steps
+    resolution: np.ndarray  # per active scalar: a searched cutoff's plateau width, else 0
+
+    @property
+    def steps(self) -> int:
+        return len(self.costs)
+
+
+def values_of(params, u) -> np.ndarray:
+    """The parameters' values at unconstrained u, float64."""
+    return np.array([float(p.to_value(u[k])) for k, p in enumerate(params)])
+
+
+def plan(settings: Settings, scene, params) -> list[Run | Search]:
+    """The stages that take the start to the fitted point, in order."""
+    everything = tuple(range(len(params)))
+
+    def objective(smoothed: bool, moving) -> Objective:
+        scalar = settings.solver in MINIMISERS
+        return Objective(
+            scene, tuple(params), settings.loss, settings.loss_scale, smoothed, scalar, moving
+        )
+
+    solver = make_solver(settings.solver, settings.rtol, settings.atol, settings.learning_rate)
+    cutoffs = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
+    if not cutoffs:
+        many = len(settings.levels) > 1
+        return [
+            Run(solver, objective(False, everything), 0.0, f"{f:.4g} of the pixels" * many, i)
+            for i, f in enumerate(settings.levels)
+        ]
+    coarse = make_solver(settings.solver, *ANNEAL_TOLERANCES, settings.learning_rate)
+    smooth = objective(True, everything)
+    stages: list[Run | Search] = [
+        Run(coarse, smooth, width, f"edge {width:g} deg", 0, ANNEAL_STEPS)
+        for width in SPOT_SCHEDULE[:-1]
+    ]
+    rest = tuple(k for k in everything if k not in cutoffs)
+    exact = objective(True, rest)
+    for _ in range(CUTOFF_ROUNDS):
+        stages += [Search(exact, k) for k in cutoffs]
+        if rest:
+            stages.append(Run(solver, exact, 0.0, "exact edge", len(settings.levels) - 1))
+    return stages
+
+
+def solve(settings: Settings, stages, u, d, problems, report) -> Solution:
+    """Run `stages` from unconstrained u (the active scalars) with scales d, on
+    `problems` (one per pixel level).  `report(stage, step, cost, size)` after each step
+    (step counted over all stages)."""
+    u = np.array(u, np.float64)
+    costs, times, seconds = [], [], 0.0
+    status, result = Status.max_steps, optx.RESULTS.successful
+    resolution = np.zeros(len(u))
+    for stage in stages:
+        if isinstance(stage, Search):
+            try:
+                u[stage.k], resolution[stage.k] = search_cutoff(
+                    stage.objective, stage.k, u, d, problems[-1], settings.jdtype
+                )
+            except KeyboardInterrupt:
+                status = Status.interrupted
+                break
+            continue
+        limit = int(min(stage.limit, settings.max_steps - len(costs)))
+        run = run_stage(settings, stage, u, d, problems[stage.level], limit, report, len(costs))
+        u, status, result = run.u, run.status, run.result
+        costs += run.costs
+        times += run.step_seconds
+        seconds += run.seconds
+        if status is Status.interrupted:
+            break
+    return Solution(u, status, result, tuple(costs), tuple(times), seconds, resolution)
+
+
+def run_stage(settings: Settings, stage: Run, u, d, problem, limit, report, before=0):
+    """One solver run from u: a Solution of this stage alone (resolution unused)."""
+    objective, moving = stage.objective, list(stage.objective.moving)
+    cast = lambda x: jnp.asarray(x, settings.jdtype)  # noqa: E731
+    args = (problem, cast(u), cast(d[moving]), cast(stage.width))
+    costs, times = [], []
+    status, result = Status.max_steps, optx.RESULTS.successful
+    at = u  # where the stage is now
+    # The best point of the stage, and whether it has settled: an improving step that
+    # moves no value by more than SETTLED * rtol of itself ends the solve (in z it may
+    # still move far: near a range end the transforms are flat, and there the solve would
+    # creep on for hundreds of steps).
+    best_cost, best_u, best_values = math.inf, u, None
+    # A trust-region solve that has not lowered its lowest cost by rtol in STALL steps is
+    # at the cost's rounding floor (where a parameter at a range end, whose transform is
+    # flat, can wander without changing anything): it has converged.
+    lowest, since = math.inf, 0
+    t0 = time.perf_counter()
+    try:
+        for z, cost, size, done, result, seconds in _steps(
+            stage.solver, objective, cast(np.zeros(len(moving))), args, limit
+        ):
+            costs.append(cost)
+            times.append(seconds)
+            at = _moved(u, moving, d, z)
+            settled = False
+            if cost < best_cost:
+                values = values_of(objective.params, at)
+                if best_values is not None:
+                    change = np.abs(values - best_values)
+                    tol = SETTLED * settings.rtol * np.maximum(np.abs(best_values), 1e-3)
+                    settled = bool(np.all(change <= tol))
+                best_cost, best_u, best_values = cost, at, values
+            report(stage.name, before + len(costs), cost, size)
+            if done:
+                ok = result == optx.RESULTS.successful
+                status = Status.converged if ok else Status.failed
+                break
+            if settled and len(costs) > 1:
+                status = Status.converged
+                break
+            since = 0 if cost < lowest * (1 - stage.solver.rtol) else since + 1
+            lowest = min(lowest, cost)
+            if isinstance(stage.solver, HessianForm) and since >= STALL:
+                status = Status.converged
+                break
+    except KeyboardInterrupt:
+        at, status = best_u, Status.interrupted
+    seconds = time.perf_counter() - t0
+    return Solution(at, status, result, tuple(costs), tuple(times), seconds, None)
+
+
+def _moved(u, moving, d, z) -> np.ndarray:
+    out = np.array(u, np.float64)
+    out[moving] += d[moving] * np.asarray(z, np.float64)
+    return out
+
+
+def _cast_floats(tree, dtype):
+    def cast(x):
+        if eqx.is_inexact_array(x) and x.dtype != dtype:
+            return x.astype(dtype)
+        return x
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def _cost(state):
+    info = getattr(state, "f_info", None)
+    if info is not None and hasattr(info, "residual"):
+        return 0.5 * jnp.sum(info.residual**2)
+    if info is not None and hasattr(info, "f"):
+        return info.f
+    return state.f
+
+
+@eqx.filter_jit
+def _step(solver, objective, z, state, args):
+    """One solver step; compiled once per (solver, objective, shapes), reused by every
+    stage and every call."""
+    options, tags = {}, frozenset()
+    z, state, _ = solver.step(objective, z, args, options, state, tags)
+    state = _cast_floats(state, z.dtype)
+    done, result = solver.terminate(objective, z, args, options, state, tags)
+    return z, state, done, result, _cost(state)
+
+
+# By solver, objective and shapes: the residuals' shape (whose tracing costs ~0.1 s) and
+# the static parts of the solver's state.  Bounded: the oldest entries go first.
+_STATIC: collections.OrderedDict = collections.OrderedDict()
+_STATIC_SIZE = 64
+
+
+def _init(solver, objective, z0, args):
+    """The solver's first state.  A new state carries a new linearisation jaxpr, which
+    jit compares by identity: the first one's static parts are reused, so that later
+    stages and fits hit the compiled step."""
+    options, tags = {}, frozenset()
+    leaves, treedef = jax.tree_util.tree_flatten((z0, args))
+    key = (
+        solver,
+        objective,
+        treedef,
+        tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
+    )
+    try:
+        hash(key)
+    except TypeError:  # a solver holding unhashable fields (GaussNewton's learning rate)
+        key = (id(solver),) + key[1:]
+    f_struct, static = _STATIC.get(key, (None, None))
+    if f_struct is None:
+        f_struct = jax.eval_shape(lambda: objective(z0, args)[0])
+    state = solver.init(objective, z0, args, options, f_struct, None, tags)
+    # optimistix makes some scalars of its state (the trust region's step size) in the
+    # default float type; with x64 on they would turn a float32 solve into a mixed one.
+    state = _cast_floats(state, z0.dtype)
+    if static is None:
+        static = eqx.filter(state, eqx.is_array, inverse=True)
+        _STATIC[key] = (f_struct, static)
+        while len(_STATIC) > _STATIC_SIZE:
+            _STATIC.popitem(last=False)
+    _STATIC.move_to_end(key)
+    return eqx.combine(eqx.filter(state, eqx.is_array), static)
+
+
+def _steps(solver, objective, z0, args, limit):
+    """Up to `limit` solver steps from z0, yielding after each (z, cost, the largest
+    change of z, done, optimistix's result, seconds)."""
+    state = _init(solver, objective, z0, args)
+    # optax's Adam raises a float to its int32 step count, which strict promotion refuses.
+    if isinstance(solver, optx.OptaxMinimiser):
+        promotion = jax.numpy_dtype_promotion("standard")
+    else:
+        promotion = contextlib.nullcontext()
+    z = z0
+    for _ in range(limit):
+        t0 = time.perf_counter()
+        with promotion:
+            z_new, state, done, result, cost = _step(solver, objective, z, state, args)
+        cost = float(cost)  # (waits for the step)
+        seconds = time.perf_counter() - t0
+        size = float(np.max(np.abs(np.asarray(z_new) - np.asarray(z))))
+        z = z_new
+        yield z, cost, size, bool(done), result, seconds
+
+
+@eqx.filter_jit
+def _costs(objective, u_rows, args):
+    """The exact cost at each row of u (one forward evaluation each, in sequence)."""
+    problem, d, smoothing = args
+
+    def one(u):
+        r = objective.residuals(jnp.zeros_like(d), (problem, u, d, smoothing))
+        return jnp.sum(r * r)
+
+    return jax.lax.map(one, u_rows)
+
+
+def search_cutoff(objective, k, u, d, problem, dtype, span=0.5, n=41, rounds=4):
+    """The cutoff k minimising the exact (step-edged) cost, by a nested grid search, as
+    (its unconstrained value, the width of the plateau it sits in, in degrees).
+
+    The cost is piecewise constant in the cutoff (it changes only as pixels or vertices
+    cross the cone's edge), so the search keeps the middle of the best plateau; its width
+    is the resolution the images give the cutoff.
+    """
+    p = objective.params[k]
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    d_moving = cast(d[list(objective.moving)])
+    value = float(p.to_value(u[k]))
+    for _ in range(rounds):
+        grid = np.clip(value + np.linspace(-span, span, n), p.lo, p.hi)
+        rows = np.tile(u, (n, 1))
+        rows[:, k] = [p.to_unconstrained(c, nudge=False) for c in grid]
+        cost = np.asarray(_costs(objective, cast(rows), (problem, d_moving, cast(0.0))))
+        best = np.flatnonzero(cost <= cost.min() * (1 + 1e-12) + 1e-300)
+        lo, hi = grid[max(best[0] - 1, 0)], grid[min(best[-1] + 1, n - 1)]
+        value = float(0.5 * (grid[best[0]] + grid[best[-1]]))
+        span = (hi - lo) / 2
+    return p.to_unconstrained(value, nudge=False), float(hi - lo)
