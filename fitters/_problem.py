@@ -1,8 +1,9 @@
 """The least-squares problem: residuals of predicted against observed covered pixels.
 
 Observed images are linear (sRGB ones were decoded on load), RGB or RGBA: a pixel whose
-alpha is 0 is left out of the residuals.  In a clamped (LDR) scene a
-pixel channel at the clip level (>= 1) says only "at least this bright": it is censored,
+alpha is 0 is left out of the residuals.  In a clamped (LDR) scene, and in any integer
+image file (which saturates at 1 whatever the scene says), a pixel channel at the clip
+level (>= 1) says only "at least this bright": it is censored,
 contributing pred - obs only when the prediction is darker, nothing when brighter.
 """
 
@@ -29,6 +30,16 @@ class Problem(eqx.Module):
     observed: list[jax.Array]  # (K, 3) per view
     censored: list[jax.Array]  # (K, 3) bool per view
     weights: list[jax.Array]  # () sqrt of each view's weight
+
+
+_INTEGER_FILES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+
+
+def clips_at_one(scene, i: int) -> bool:
+    """Whether view `i`'s observed value 1 means "at least 1": in a clamped (LDR) scene,
+    and in any integer file (PNG, TIFF, JPEG), which cannot hold more whatever the scene."""
+    ext = scene.views[i].image.rsplit(".", 1)[-1].lower()
+    return bool(scene.light_model.clamp) or f".{ext}" in _INTEGER_FILES
 
 
 def make_problem(
@@ -73,7 +84,7 @@ def make_problem(
         k &= opaque
         keep.append(k)
         observed.append(jnp.asarray(obs[k], dtype))
-        censored.append(jnp.asarray((obs[k] >= 1.0) & scene.light_model.clamp))
+        censored.append(jnp.asarray((obs[k] >= 1.0) & clips_at_one(scene, i)))
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     frames = prepare(scene, mode, dtype, gbufs, keep)

@@ -1,0 +1,297 @@
+"""Goodness of fit: do the fitted parameters explain the images, view by view?
+
+A fit that converges has found the best parameters of the model, not shown that the model
+describes the images.  This module compares the residuals at the solution with the noise
+the images allow, and returns a verdict, `good` or `poor` with its reason.
+
+The noise a view allows is the largest of
+- its encoding's quantisation floor: step / sqrt(12) per sample, where the step of an
+  8- or 16-bit file is 1/255 or 1/65535 in its encoded units, mapped to linear units by
+  the slope of the sRGB decode at the observed value for sRGB files; float EXR files
+  round to float32 (a relative step of 2^-23), effectively nothing;
+- a known noise sigma, when the caller has one (a synthetic set's noise spec);
+- the noise measured from the residuals themselves, by *differences of neighbouring
+  pixels*: sensor noise is independent from pixel to pixel, so for neighbours a and b,
+  E[(r_a - r_b)^2] / 2 is the noise variance, while a model error (a wrong parameter, a
+  wrong image, a misplaced camera) varies smoothly across the image and cancels in the
+  difference.  This is what separates a noisy but correct set (residual rms ~ the local
+  estimate) from a systematically wrong fit (residual rms far above it), where a MAD of
+  the residuals alone would not: a wrong fit has a large MAD too.  Without pixel
+  positions the MAD of the residuals stands in, and only the floor can call a fit poor.
+- ABSOLUTE_FLOOR (1e-4 of full scale), the accuracy a float32 fit stops at: residuals
+  below it are never called poor.
+
+Verdict `poor` when the pooled residual rms exceeds POOR_RATIO times the pooled noise, or
+when some view is an outlier: its rms both exceeds POOR_RATIO times its own noise and,
+relative to its noise, OUTLIER_RATIO times the median of the other views' (a robust
+outlier test: the median ignores the bad views).  Everything here is NumPy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "ABSOLUTE_FLOOR",
+    "OUTLIER_RATIO",
+    "POOR_RATIO",
+    "Assessment",
+    "assess",
+    "noise_floor",
+    "quantisation_floor",
+    "view_residuals",
+]
+
+POOR_RATIO = 3.0  # residual rms / noise above this: the model does not explain the images
+OUTLIER_RATIO = 2.0  # a view's rms/noise over the other views' median of it: an outlier
+ABSOLUTE_FLOOR = 1e-4  # linear units: a float32 fit's accuracy; never poor below it
+_MAD = 1.4826  # MAD -> sigma for a normal distribution
+# E[x^2 | x^2 below its 95th percentile] / E[x^2] for a normal x: trimming the largest 5% of
+# the squared differences (edges, where a model error is not smooth) leaves this much.
+_TRIM, _TRIMMED_FRACTION = 0.95, 0.7589
+
+
+# --- the floor from the encoding ---------------------------------------------------------------
+
+
+def _srgb_decode_slope(code: np.ndarray) -> np.ndarray:
+    """d(linear)/d(code) of the sRGB decode, code in [0, 1]."""
+    return np.where(
+        code <= 0.04045,
+        1.0 / 12.92,
+        (2.4 / 1.055) * ((np.maximum(code, 0.04045) + 0.055) / 1.055) ** 1.4,
+    )
+
+
+def _srgb_encode(x: np.ndarray) -> np.ndarray:
+    power = 1.055 * np.maximum(x, 0.0031308) ** (1 / 2.4) - 0.055
+    return np.where(x <= 0.0031308, x * 12.92, power)
+
+
+def quantisation_floor(observed, bits: int | None, encoding: str = "linear") -> float:
+    """The rms rounding error (linear units) of storing `observed` (linear values, any shape)
+    at `bits` per sample (8 or 16; None: float32, as EXR) with `encoding` ("linear" or "srgb")."""
+    v = np.asarray(observed, dtype=np.float64).ravel()
+    if v.size == 0:
+        return 0.0
+    if bits is None:  # float32: half a unit in the last place, relative
+        step = np.abs(v) * 2.0**-23
+    else:
+        code_step = 1.0 / (2**bits - 1)
+        if encoding == "srgb":
+            step = _srgb_decode_slope(_srgb_encode(np.clip(v, 0.0, 1.0))) * code_step
+        else:
+            step = np.full(v.shape, code_step)
+    return float(np.sqrt(np.mean(step**2) / 12.0))
+
+
+_BITS_BY_EXTENSION = {".png": 8, ".tif": 16, ".tiff": 16, ".jpg": 8, ".jpeg": 8, ".exr": None}
+
+
+def noise_floor(scene, i: int, observed, *, sigma: float | None = None) -> float:
+    """The noise floor (linear units, rms per sample) of view `i` of `scene`: its image's
+    quantisation floor at the `observed` linear values (the fitted pixels, any shape),
+    combined in quadrature with a known noise `sigma` when given.
+
+    The bit depth is read from the image file's header; without the file (images given in
+    memory) it goes by the extension: PNG and JPEG 8, TIFF 16, EXR float.
+    """
+    from invlight import InvlightError
+    from invlight._image import image_bits
+
+    view = scene.views[i]
+    try:
+        bits = image_bits(scene.image_path(i))
+    except InvlightError:
+        bits = _BITS_BY_EXTENSION.get(Path(view.image).suffix.lower(), 8)
+    q = quantisation_floor(observed, bits, view.encoding)
+    return float(np.hypot(q, sigma or 0.0))
+
+
+# --- residuals from images -------------------------------------------------------------------
+
+
+def view_residuals(images, fitted, gbufs, *, clamp=True):
+    """Per view, the linear residuals fitted - observed at the pixels a fit uses.
+
+    `images`: the observed (H, W, 3) or RGBA (H, W, 4) linear images; `fitted`: the
+    renders at the solution (`invlight.render(result.scene, gbufs=gbufs)`); `gbufs`: the
+    G-buffers.  Covered pixels only, alpha-0 pixels left out; with `clamp` (a bool, or one
+    per view: `[fitters._problem.clips_at_one(scene, i) ...]`, an LDR scene or an integer
+    file) a channel observed at >= 1 is censored as the fit censors it (a prediction
+    brighter than the clip level is no error).  Returns three lists: residuals (K, 3), the flat
+    pixel indices (K,) and the observed values (K, 3).
+    """
+    residuals, pixels, observed = [], [], []
+    clamps = [clamp] * len(gbufs) if isinstance(clamp, bool) else list(clamp)
+    for image, fit, gb, clamp in zip(images, fitted, gbufs, clamps):
+        image = np.asarray(image, dtype=np.float64)
+        flat = image.reshape(-1, image.shape[2])[gb.pixel]
+        keep = flat[:, 3] > 0 if image.shape[2] == 4 else np.ones(len(flat), bool)
+        obs = flat[keep, :3]
+        pred = np.asarray(fit, dtype=np.float64).reshape(-1, 3)[gb.pixel][keep]
+        r = pred - obs
+        if clamp:
+            r = np.where(obs >= 1.0, np.minimum(r, 0.0), r)
+        residuals.append(r)
+        pixels.append(np.asarray(gb.pixel)[keep])
+        observed.append(obs)
+    return residuals, pixels, observed
+
+
+# --- the assessment ----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Assessment:
+    """`views`: one stats dict per view (FIT.json's `stats.views`); `fit_quality`: the
+    verdict (FIT.json's `stats.fit_quality`); `warnings`: sentences for the user."""
+
+    views: list[dict]
+    fit_quality: dict
+    warnings: list[str]
+
+    @property
+    def poor(self) -> bool:
+        return self.fit_quality["verdict"] == "poor"
+
+
+def _local_sigma(r: np.ndarray, pixel: np.ndarray, width: int) -> float | None:
+    """Noise sigma from differences of horizontally and vertically neighbouring residuals
+    (both non-zero: an exact 0 is a censored channel), trimmed of the largest 5%."""
+    pixel = np.asarray(pixel)
+    diffs = []
+    for step in (1, width):
+        b = np.searchsorted(pixel, pixel + step)
+        b = np.minimum(b, len(pixel) - 1)
+        ok = pixel[b] == pixel + step
+        if step == 1:
+            ok &= (pixel % width) != width - 1  # not across the end of a row
+        d = r[ok] - r[b[ok]]
+        used = (r[ok] != 0) & (r[b[ok]] != 0)
+        diffs.append(d[used])
+    d2 = np.concatenate(diffs) ** 2
+    if d2.size < 16:
+        return None
+    cut = np.quantile(d2, _TRIM)
+    kept = d2[d2 <= cut]
+    return float(np.sqrt(np.mean(kept) / (2.0 * _TRIMMED_FRACTION)))
+
+
+def _view_stats(r: np.ndarray, floor: float, pixel, width) -> dict:
+    r = np.asarray(r, dtype=np.float64).reshape(-1, 3) if np.size(r) else np.zeros((0, 3))
+    a = np.abs(r)
+    nz = r[r != 0]
+    mad = _MAD * float(np.median(np.abs(nz - np.median(nz)))) if nz.size else 0.0
+    local = None if pixel is None or len(r) == 0 else _local_sigma(r, pixel, int(width))
+    measured = mad if local is None else local
+    noise = max(floor, measured, ABSOLUTE_FLOOR)
+    rmse = float(np.sqrt(np.mean(r**2))) if r.size else 0.0
+    p50, p90, p99 = (float(x) for x in np.quantile(a, [0.5, 0.9, 0.99])) if r.size else (0.0,) * 3
+    return {
+        "rmse": rmse,
+        "pixels": int(len(r)),
+        "abs_residual_p50": p50,
+        "abs_residual_p90": p90,
+        "abs_residual_p99": p99,
+        "mad_sigma": mad,
+        "local_sigma": local,
+        "floor": float(floor),
+        "noise": noise,
+        "ratio": rmse / noise,
+    }
+
+
+def assess(
+    residuals,
+    floors,
+    names,
+    *,
+    pixels=None,
+    widths=None,
+    n_params: int = 0,
+) -> Assessment:
+    """Judge a fit by its residuals.
+
+    `residuals`: per view, the linear residuals (K_i, 3) at the solution (prediction minus
+    observation, censored channels already applied as 0 or min(r, 0)); `floors`: per view,
+    the noise floor from `noise_floor`; `names`: per view, how to name it to the user
+    (e.g. "views[2] (images/002.png)").  `pixels` and `widths` (optional, recommended):
+    per view, the flat pixel index i*W + j of each residual row (ascending, as a G-buffer's
+    `pixel`) and the image width, for the local noise estimate.  `n_params`: the number of
+    fitted parameters, for the reduced chi2.
+    """
+    n = len(residuals)
+    if not (len(floors) == len(names) == n) or n == 0:
+        raise ValueError(f"assess: {n} residual arrays, {len(floors)} floors, {len(names)} names")
+    pixels = [None] * n if pixels is None else list(pixels)
+    widths = [None] * n if widths is None else list(widths)
+    views = [
+        {"name": names[i], **_view_stats(residuals[i], floors[i], pixels[i], widths[i])}
+        for i in range(n)
+    ]
+    counts = np.array([3 * v["pixels"] for v in views], dtype=np.float64)
+    sq = np.array([v["rmse"] ** 2 for v in views]) * counts
+    noise2 = np.array([v["noise"] ** 2 for v in views]) * counts
+    total = counts.sum()
+    rms = float(np.sqrt(sq.sum() / total)) if total else 0.0
+    noise = float(np.sqrt(noise2.sum() / total)) if total else ABSOLUTE_FLOOR
+    floor = float(np.sqrt(np.sum(np.square(floors) * counts) / total)) if total else 0.0
+    dof = max(total - n_params, 1.0)
+    chi2 = float(sq.sum() / (dof * noise**2))
+    ratio = rms / noise
+
+    outliers = []
+    if n >= 2:
+        ratios = np.array([v["ratio"] for v in views])
+        for i, v in enumerate(views):
+            others = float(np.median(np.delete(ratios, i)))
+            v["outlier"] = bool(
+                v["ratio"] > POOR_RATIO and v["ratio"] > OUTLIER_RATIO * max(others, 1.0)
+            )
+            if v["outlier"]:
+                outliers.append(i)
+    else:
+        views[0]["outlier"] = False
+
+    warnings, reasons = [], []
+    if outliers:
+        listed = ", ".join(f"{views[i]['name']} (rms {views[i]['rmse']:.3g})" for i in outliers)
+        others = float(np.median([v["rmse"] for i, v in enumerate(views) if i not in outliers]))
+        text = (
+            f"{listed} fit{'s' if len(outliers) == 1 else ''} far worse than the other views "
+            f"(median rms {others:.3g}): a bad image (a blank or wrong file) or a wrong camera? "
+            f"Refit with --loss huber to discount {'it' if len(outliers) == 1 else 'them'}, or "
+            f"leave {'it' if len(outliers) == 1 else 'them'} out with "
+            f"--drop-views {','.join(str(i) for i in outliers)}"
+        )
+        warnings.append(text)
+        reasons.append(text)
+    if ratio > POOR_RATIO:
+        text = (
+            f"the residual rms {rms:.3g} is {ratio:.1f}x the noise the images allow "
+            f"({noise:.3g}): the model does not explain the images (a wrong camera, a wrong "
+            "or bad image, or lighting the model cannot describe)"
+        )
+        warnings.append(text)
+        reasons.insert(0, text)
+    verdict = "poor" if reasons else "good"
+    reason = (
+        "; ".join(reasons)
+        if reasons
+        else f"the residual rms {rms:.3g} is at the noise the images allow ({noise:.3g})"
+    )
+    quality = {
+        "verdict": verdict,
+        "reason": reason,
+        "residual_rms": rms,
+        "noise_floor": noise,
+        "quantisation_floor": floor,
+        "ratio": ratio,
+        "reduced_chi2_vs_floor": chi2,
+        "outlier_views": outliers,
+    }
+    return Assessment(views, quality, warnings)
