@@ -9,6 +9,9 @@ from ._analysis import information_criteria as information_criteria
 from ._fit import QUALITIES as QUALITIES
 from ._fit import TOLERANCES as TOLERANCES
 from ._fit import fit as fit
+from ._many import SetError as SetError
+from ._many import SetFit as SetFit
+from ._many import fit_many as fit_many
 from ._params import Parameter as Parameter
 from ._params import free_parameters as free_parameters
 from ._params import with_values as with_values

@@ -10,6 +10,7 @@ traceback).
 from __future__ import annotations
 
 import argparse
+import glob
 import math
 import os
 import signal
@@ -57,6 +58,13 @@ def _scale(text: str) -> float:
     return x
 
 
+def _positive(text: str) -> int:
+    n = _steps(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1; got {text!r}")
+    return n
+
+
 def _fractions(text: str) -> tuple[float, ...]:
     """Numbers separated by commas (`fit` checks that they are an ascending schedule)."""
     try:
@@ -89,8 +97,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=("fragment", "vertex"))
 
     f = sub.add_parser("fit", help="fit the free parameters of a scene to its images")
-    f.add_argument("scene", type=Path)
+    f.add_argument("scene", type=Path, nargs="+", help="scene files, set folders or globs")
     f.add_argument("--out", type=Path, required=True)
+    # Collections (several scenes, a glob, a folder of sets, or any of these three flags):
+    # --out is a folder of <set>/fit.json and summary.csv / summary.json.
+    f.add_argument("--jobs", type=_positive, help="local worker processes (default: cores)")
+    f.add_argument("--scheduler", metavar="ADDRESS", help="run on this Dask scheduler")
+    f.add_argument("--resume", action="store_true", help="skip sets whose fit.json is done")
     f.add_argument("--solver", choices=("lm", "dogleg", "gn", "bfgs", "adam"), default="lm")
     f.add_argument("--quality", choices=("fast", "balanced", "accurate"))
     f.add_argument("--dtype", choices=("float32", "float64"))
@@ -300,6 +313,9 @@ class _CtrlC:
 
 
 def _fit(a) -> int:
+    if _is_collection(a):
+        return _fit_many(a)
+    a.scene = a.scene[0]
     import jax
 
     import fitters
@@ -368,6 +384,139 @@ def _fit(a) -> int:
     if st.status is fitters.Status.interrupted:
         return EXIT_INTERRUPTED
     return 0 if result.converged else EXIT_NOT_CONVERGED
+
+
+def _is_collection(a) -> bool:
+    """Whether `fit` runs over a collection: several scenes, a glob or a folder of sets, or
+    a collection's flag.  One scene with --out FILE.json is the single fit, as ever."""
+    if len(a.scene) > 1 or a.jobs is not None or a.scheduler or a.resume:
+        return True
+    text = str(a.scene[0])
+    try:
+        if not a.scene[0].exists():
+            return glob.has_magic(text)
+        return a.scene[0].is_dir() and not (a.scene[0] / "scene.json").is_file()
+    except OSError:  # e.g. a name too long: the single fit reports it
+        return False
+
+
+def _fit_many(a) -> int:
+    """`fit` over a collection: DIR/<set>/fit.json as each set finishes, then DIR/summary.csv
+    and DIR/summary.json; the exit code is the most serious among the sets (1, 2, 3, 0) and
+    130 on Ctrl-C, which keeps every finished fit.json."""
+    import time
+
+    import fitters
+    from fitters import _many as many
+
+    t0 = time.perf_counter()
+    if a.out.suffix.lower() == ".json":
+        raise InvlightError(
+            f"--out {str(a.out)!r}: several image sets need a folder (it gets <set>/fit.json "
+            "and summary.csv)"
+        )
+    _check_writable(a.out, "--out", "folder")
+    if a.report:
+        raise InvlightError("--report: not available for several image sets")
+    items = many.expand_inputs(a.scene)
+    names = many.set_names(items)
+    options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
+    if a.dtype:
+        options["dtype"] = a.dtype
+    if a.subsample:
+        options["subsample"] = a.subsample
+    if a.free == ["auto"]:
+        options["free"] = "auto"
+    elif a.free is not None:
+        options.update(free=list(a.free), _free_option=True)
+    options.update(solver=a.solver, max_steps=a.max_steps, mode=a.mode, loss=a.loss)
+    options["loss_scale"] = a.loss_scale
+
+    rows: dict[str, dict] = {}
+    todo = []
+    for item, name in zip(items, names):
+        fit_path = a.out / name / "fit.json"
+        done = many.completed(fit_path, many.content_hash(item)) if a.resume else None
+        if done is not None:
+            rows[name] = many.summary_row(name, item, done, resumed=True, fit_path=fit_path)
+        else:
+            todo.append((item, name))
+
+    from tqdm import tqdm
+
+    show = a.progress or (not a.quiet and sys.stderr.isatty())
+    bar = tqdm(
+        total=len(items), initial=len(rows), unit="set", desc="fit", file=sys.stderr,
+        disable=not show, dynamic_ncols=True,
+    )  # fmt: skip
+    failures, interrupted = 0, False
+
+    def say(line: str) -> None:  # a line per failure as it happens, above the bar
+        if show:
+            tqdm.write(line, file=sys.stderr)
+        else:
+            print(line, file=sys.stderr)
+
+    client = None
+    results = iter(())
+    try:
+        if todo and a.scheduler:
+            import distributed
+
+            try:
+                client = distributed.Client(a.scheduler, timeout="20s")
+            except (OSError, TimeoutError, ValueError) as e:
+                raise InvlightError(f"--scheduler {a.scheduler!r}: cannot connect ({e})") from None
+        results = fitters.fit_many(
+            [item for item, _ in todo],
+            names=[name for _, name in todo],
+            client=client,
+            jobs=a.jobs,
+            select=a.select,
+            **options,
+        )
+        for item, r in results:
+            fit_path = a.out / r.name / "fit.json"
+            if isinstance(r, fitters.SetFit):
+                fitters.write_json(fit_path, r.fit)
+                rows[r.name] = many.summary_row(r.name, item, r, fit_path=fit_path)
+                if not r.converged:
+                    failures += 1
+                    say(f"{r.status}: {r.name}: {r.stats.get('steps')} steps; wrote {fit_path}")
+            else:
+                rows[r.name] = many.summary_row(r.name, item, r)
+                failures += 1
+                say(f"{'error' if r.status == 'bad_input' else r.status}: {r.name}: {r.message}")
+            bar.set_postfix_str(f"{failures} failed" if failures else "", refresh=False)
+            bar.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if hasattr(results, "close"):
+            results.close()  # cancels what is left, closes the embedded cluster
+        if client is not None:
+            client.close()
+        bar.close()
+    ordered = [rows[n] for n in names if n in rows]
+    unfinished = [n for n in names if n not in rows]
+    csv_path, _ = many.write_summary(
+        a.out, ordered, interrupted=interrupted, unfinished=unfinished,
+        seconds=time.perf_counter() - t0,
+    )  # fmt: skip
+    counts: dict[str, int] = {}
+    for row in ordered:
+        counts[row["status"]] = counts.get(row["status"], 0) + 1
+    told = ", ".join(f"{n} {s}" for s, n in counts.items()) or "none fitted"
+    resumed = sum(row["resumed"] for row in ordered)
+    print(
+        f"{len(ordered)} of {len(items)} sets: {told}"
+        + (f" ({resumed} kept from an earlier run)" if resumed else "")
+        + f" in {time.perf_counter() - t0:.1f} s; wrote {csv_path}"
+    )
+    if interrupted:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return many.exit_code(row["status"] for row in ordered)
 
 
 def _bench(a) -> int:
