@@ -33,7 +33,7 @@ import math
 import equinox as eqx
 import numpy as np
 
-from invlight._errors import InvlightError
+from invlight import InvlightError
 
 __all__ = ["GRAMMAR", "NoiseSpec", "apply_noise", "clip", "expose", "parse_noise"]
 

@@ -23,9 +23,7 @@ from collections.abc import Callable
 import numpy as np
 import trimesh
 
-from invlight._camera import orbit, orthographic, perspective
-from invlight._records import Light, LightModel, Material
-from invlight._scene import Scene, View
+from invlight import Light, LightModel, Material, Scene, View, orbit, orthographic, perspective
 
 __all__ = ["PRESETS", "Preset", "describe_presets"]
 
