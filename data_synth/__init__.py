@@ -2,7 +2,7 @@
 
 `make(preset, ...)` renders a named preset (`PRESETS`), adds a camera's noise
 (`parse_noise`) and returns a `SyntheticSet`, whose `write(folder)` writes scene.json, the
-mesh, the images and truth.json (DESIGN.md section 3).
+mesh, the images and truth.json (docs/scene-format.md).
 """
 
 from ._make import FORMATS, SyntheticSet, make, perturb

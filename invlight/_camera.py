@@ -1,6 +1,6 @@
 """Cameras: view and projection matrices in GL's conventions, and the rays through pixels.
 
-Conventions (DESIGN §3): matrices are 4x4, row-major in mathematical order (a point is a
+Conventions (docs/scene-format.md): matrices are 4x4, row-major in mathematical order (a point is a
 column vector, ``clip = projection @ view @ [x, y, z, 1]``); ``view`` maps world to eye space,
 where the camera sits at the origin looking down -z; ``projection`` is a GL clip matrix. Image
 row 0 is the top row, and pixel (i, j) has its centre at NDC

@@ -1,4 +1,4 @@
-"""Scenes: what scene.json holds (DESIGN.md section 3), loaded, validated and written back.
+"""Scenes: what scene.json holds (docs/scene-format.md), loaded, validated and written back.
 
 A scene is a mesh, its material, lights in world space, a light model, and views (an image
 with the camera that took it).  `load_scene` reads scene.json and the mesh it names and
@@ -576,12 +576,15 @@ def _vertex_normals(r: _Reader, name: str, mesh: trimesh.Trimesh) -> np.ndarray:
         r.fail(f"{name!r} has vertex normals with only {', '.join(present)} (needs nx, ny, nz)")
     used = np.zeros(len(mesh.vertices), dtype=bool)
     used[np.asarray(mesh.faces).ravel()] = True
-    # Normals from the file are in trimesh's cache, and only there: mesh.vertex_normals
-    # would silently compute new ones if the file's were missing or of the wrong shape.
-    stored = mesh._cache["vertex_normals"]
-    if stored is None:
-        return _unit_rows(mesh.vertex_normals, used)
-    normals = np.asarray(stored, dtype=np.float64)
+    # trimesh keeps a file's normals and computes them otherwise (area-weighted), so the
+    # file had its own where they differ from the computed ones; only those are checked
+    # (a vertex that only degenerate faces use has a computed normal of 0).
+    normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    computed = trimesh.geometry.weighted_vertex_normals(
+        len(mesh.vertices), mesh.faces, mesh.face_normals, mesh.face_angles
+    )
+    if not present and np.array_equal(normals, computed):
+        return _unit_rows(normals, used)
     bad = used & ~(np.isfinite(normals).all(axis=1) & normals.any(axis=1))
     if bad.any():
         i = int(np.argmax(bad))

@@ -212,7 +212,7 @@ def quad(x0, x1, y0, y1, z=0.0):
 
 
 def centres(width, height):
-    """NDC of every pixel centre, row 0 at the top (DESIGN section 3)."""
+    """NDC of every pixel centre, row 0 at the top (docs/scene-format.md)."""
     x = 2 * (np.arange(width) + 0.5) / width - 1
     y = 1 - 2 * (np.arange(height) + 0.5) / height
     return np.meshgrid(x, y)
