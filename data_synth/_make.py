@@ -114,8 +114,12 @@ class SyntheticSet:
     truth: Scene
     images: tuple[np.ndarray, ...]
 
-    def write(self, out_dir) -> Path:
+    def write(self, out_dir, *, force: bool = False) -> Path:
         """Write the set into `out_dir` and return the path of its scene.json.
+
+        Into an existing folder, a file the set would write over (its scene.json,
+        truth.json, mesh or an image) is an InvlightError naming it, unless `force`: a set
+        never replaces a user's files by surprise.
 
         The set is first written completely into a temporary folder beside `out_dir`, so
         a failure leaves no half-written set.  A new `out_dir` is then that folder, renamed;
@@ -127,6 +131,15 @@ class SyntheticSet:
         out = Path(out_dir).absolute()
         if out.exists() and not out.is_dir():
             raise InvlightError(f"{out}: exists and is not a folder")
+        if out.exists() and not force:
+            targets = ["scene.json", "truth.json", self.scene.mesh_path]
+            targets += [v.image for v in self.scene.views]
+            for name in targets:
+                if os.path.lexists(out / name):
+                    raise InvlightError(
+                        f"{out / name}: exists; synth writes over existing files only with "
+                        "--force (force=True)"
+                    )
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:

@@ -40,6 +40,7 @@ __all__ = [
     "POOR_RATIO",
     "Assessment",
     "assess",
+    "assess_fit",
     "noise_floor",
     "quantisation_floor",
     "view_residuals",
@@ -295,3 +296,25 @@ def assess(
         "outlier_views": outliers,
     }
     return Assessment(views, quality, warnings)
+
+
+def assess_fit(scene, images, gbufs, fitted_scene, *, mode=None, n_params: int = 0) -> Assessment:
+    """`assess` of a fit from its inputs: renders `fitted_scene` (the fit's `result.scene`)
+    on `gbufs` in float64, takes the residuals over the pixels the fit used (`view_residuals`
+    with the fit's censoring) and each view's `noise_floor`, and names views as
+    "views[i] (image)"."""
+    import jax
+    import jax.numpy as jnp
+
+    from invlight import render
+
+    from ._problem import clips_at_one
+
+    with jax.enable_x64(True):
+        fitted = render(fitted_scene, mode=mode, dtype=jnp.float64, gbufs=gbufs)
+    clamp = [clips_at_one(scene, i) for i in range(len(scene.views))]
+    r, pixels, observed = view_residuals(images, fitted, gbufs, clamp=clamp)
+    floors = [noise_floor(scene, i, observed[i]) for i in range(len(r))]
+    names = [f"views[{i}] ({v.image})" for i, v in enumerate(scene.views)]
+    widths = [v.width for v in scene.views]
+    return assess(r, floors, names, pixels=pixels, widths=widths, n_params=n_params)

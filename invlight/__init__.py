@@ -6,6 +6,8 @@ from ._camera import look_at as look_at
 from ._camera import orbit as orbit
 from ._camera import orthographic as orthographic
 from ._camera import perspective as perspective
+from ._check import ViewCheck as ViewCheck
+from ._check import check_cameras as check_cameras
 from ._errors import InvlightError as InvlightError
 from ._image import read_image as read_image
 from ._image import write_atomically as write_atomically

@@ -106,7 +106,7 @@ def _check_view(i: int, view, image: np.ndarray, gb) -> ViewCheck:
         return ViewCheck(i, view.image, covered, n_fg, inside, 1.0, iou, source, "bad", message)
     if covered == 0:
         verdict = "bad"
-        message = f"{name}: the camera sees none of the mesh; {CAUSES}"
+        message = f"{name}: no pixel of this view sees the mesh (its camera looks away); {CAUSES}"
         return ViewCheck(i, view.image, 0, n_fg, 0, 1.0, 0.0, source, verdict, message)
     if n_fg < _MIN_FOREGROUND:
         message = (

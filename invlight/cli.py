@@ -1,10 +1,12 @@
-"""The `invlight` command: synth, render, fit and bench.
+"""The `invlight` command: synth, render, check, fit and bench.
 
 This module does argument parsing and I/O only; it is the one place where invlight, the
 fitters and data_synth meet.  Exit codes: 0 success, 2 bad input (one line on stderr,
-`error: ...`), 3 a fit that did not converge (its FIT.json is still written), 130
+`error: ...`; for `check`, a camera that does not match its image), 3 a fit that did not
+converge (its FIT.json is still written), 4 fitted, but the model does not explain the
+images (FIT.json's `stats.fit_quality.verdict` is "poor"; FIT.json is still written), 130
 interrupted (Ctrl-C), 1 an internal error (a bug: please report it; --debug shows the
-traceback).
+traceback).  Nothing is written over a file the command did not make, unless --force.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from ._errors import InvlightError
 EXIT_BAD_INPUT = 2
 EXIT_NOT_CONVERGED = 3
 EXIT_INTERRUPTED = 130
+EXIT_POOR_FIT = 4  # fitted, but the model does not explain the images
 
 
 class _Parser(argparse.ArgumentParser):
@@ -65,6 +68,14 @@ def _positive(text: str) -> int:
     return n
 
 
+def _view_list(text: str) -> tuple[str, ...]:
+    """View indices or image names separated by commas (`fit` checks them against the scene)."""
+    items = tuple(x.strip() for x in text.split(","))
+    if not all(items):
+        raise argparse.ArgumentTypeError(f"expected I[,I...], e.g. 2 or 0,3; got {text!r}")
+    return items
+
+
 def _fractions(text: str) -> tuple[float, ...]:
     """Numbers separated by commas (`fit` checks that they are an ascending schedule)."""
     try:
@@ -90,11 +101,16 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--views", type=int)
     s.add_argument("--size", type=_size, help="WxH")
     s.add_argument("--shading", choices=("fragment", "vertex"))
+    s.add_argument("--force", action="store_true", help="write over existing files")
 
     r = sub.add_parser("render", help="render every view of a scene")
     r.add_argument("scene", type=Path)
     r.add_argument("--out", type=Path, required=True)
     r.add_argument("--mode", choices=("fragment", "vertex"))
+    r.add_argument("--force", action="store_true", help="write over existing images")
+
+    c = sub.add_parser("check", help="check each view's camera against its image")
+    c.add_argument("scene", type=Path)
 
     f = sub.add_parser("fit", help="fit the free parameters of a scene to its images")
     f.add_argument("scene", type=Path, nargs="+", help="scene files, set folders or globs")
@@ -119,6 +135,13 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear")
     f.add_argument("--loss-scale", type=_scale, default=0.05)
     f.add_argument("--report", type=Path, help="write per-view PNGs and a cost plot here")
+    f.add_argument("--force", action="store_true", help="--report may write over files")
+    f.add_argument(
+        "--drop-views",
+        type=_view_list,
+        metavar="I[,I...]",
+        help="leave out these views (indices from 0, or image paths as scene.json names them)",
+    )
     f.add_argument(
         "--select",
         action="store_true",
@@ -177,7 +200,7 @@ def _synth(a) -> int:
         format=a.format,
         shading=a.shading,
     )
-    s.write(a.out)
+    s.write(a.out, force=a.force)
     print(f"wrote {a.out}/scene.json, truth.json and {len(s.images)} images ({s.noise})")
     return 0
 
@@ -198,6 +221,7 @@ def _render(a) -> int:
 
     _check_writable(a.out, "--out", "folder")
     scene = load_scene(_scene_file(a.scene))
+    _refuse_overwrite([a.out / view.image for view in scene.views], a.force, "render")
     gbufs = []
     for i, view in enumerate(scene.views):  # the slow part; show progress on big sets
         gbufs.append(
@@ -216,6 +240,85 @@ def _render(a) -> int:
         write_image(a.out / view.image, image, encoding=view.encoding)
         _progress("writing", i + 1, len(scene.views))
     return 0
+
+
+def _refuse_overwrite(paths, force: bool, command: str) -> None:
+    """Refuse (exit 2, the file named) to write over an existing file, unless --force."""
+    if force:
+        return
+    for path in paths:
+        if os.path.lexists(path):
+            raise InvlightError(
+                f"{path}: exists; {command} writes over existing files only with --force"
+            )
+
+
+def _drop_views(scene, images, items):
+    """The scene and images without the views `items` names (indices or image paths)."""
+    drop = set()
+    for item in items:
+        if item.isdigit():
+            i = int(item)
+            if i >= len(scene.views):
+                raise InvlightError(
+                    f"--drop-views {item}: the scene has views 0 to {len(scene.views) - 1}"
+                )
+        else:
+            names = [v.image for v in scene.views]
+            if item not in names:
+                raise InvlightError(f"--drop-views {item!r}: no view has this image")
+            i = names.index(item)
+        drop.add(i)
+    if len(drop) == len(scene.views):
+        raise InvlightError("--drop-views: would leave no view to fit")
+    kept = [i for i in range(len(scene.views)) if i not in drop]
+    return scene.replace(views=[scene.views[i] for i in kept]), [images[i] for i in kept]
+
+
+def _protect_inputs(out: Path, scene, scene_path: Path) -> None:
+    """`fit --out` must not name the scene, its mesh or any of its images."""
+    inputs = {Path(scene_path).absolute(): "the scene file"}
+    inputs[((scene.root or Path()) / scene.mesh_path).absolute()] = "the scene's mesh"
+    for i, view in enumerate(scene.views):
+        inputs[scene.image_path(i).absolute()] = f"the image of views[{i}]"
+    target = out.absolute()
+    for path, what in inputs.items():
+        same = target == path
+        try:
+            same = same or (target.exists() and path.exists() and target.samefile(path))
+        except OSError:
+            pass
+        if same:
+            raise InvlightError(f"--out {str(out)!r}: is {what}; name a new file")
+
+
+def _camera_checks(scene, images, gbufs) -> None:
+    """The camera checks before a fit: a bad camera is an error, a doubtful one a warning."""
+    from ._check import check_cameras
+
+    checks = check_cameras(scene, images, gbufs)
+    for c in checks:
+        if c.verdict == "bad":
+            raise InvlightError(c.message)
+    for c in checks:
+        if c.verdict in ("warn", "blank"):
+            print(f"warning: {c.message}", file=sys.stderr)
+
+
+def _check(a) -> int:
+    from ._check import check_cameras, format_checks
+    from ._render import gbuffers
+    from ._scene import load_images, load_scene
+
+    scene = load_scene(_scene_file(a.scene))
+    images = load_images(scene)
+    checks = check_cameras(scene, images, gbuffers(scene))
+    print(format_checks(checks))
+    for c in checks:
+        if c.verdict != "ok":
+            kind = "error" if c.verdict == "bad" else "warning"
+            print(f"{kind}: {c.message}", file=sys.stderr)
+    return EXIT_BAD_INPUT if any(c.verdict == "bad" for c in checks) else 0
 
 
 def _progress(what: str, done: int, total: int) -> None:
@@ -332,7 +435,17 @@ def _fit(a) -> int:
         _check_writable(a.report, "--report", "folder")
     jax.config.update("jax_enable_x64", True)
     scene = load_scene(scene_path)
+    _protect_inputs(a.out, scene, scene_path)
     images = load_images(scene)
+    if a.drop_views:
+        scene, images = _drop_views(scene, images, a.drop_views)
+    if a.report:
+        names = [f"view_{i:03d}.png" for i in range(len(scene.views))] + ["cost.png"]
+        _refuse_overwrite([a.report / n for n in names], a.force, "fit --report")
+    from ._render import gbuffers
+
+    gbufs = gbuffers(scene)  # computed once: the camera checks and the fit share them
+    _camera_checks(scene, images, gbufs)
     options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
     if a.dtype:
         options["dtype"] = a.dtype
@@ -348,6 +461,7 @@ def _fit(a) -> int:
         result = fitters.fit(
             scene,
             images,
+            gbufs=gbufs,
             solver=a.solver,
             free=free,
             max_steps=a.max_steps,
@@ -358,6 +472,15 @@ def _fit(a) -> int:
             **options,
         )
     out = result.to_json()
+    quality = out["stats"].get("fit_quality")
+    if quality is None and result.converged:  # until fitters.fit assesses the fit itself
+        from fitters._quality import assess_fit
+
+        n_free = sum(not p.get("held", False) for p in out.get("parameters", []))
+        assessment = assess_fit(scene, images, gbufs, result.scene, mode=a.mode, n_params=n_free)
+        out["stats"]["views"] = assessment.views
+        out["stats"]["fit_quality"] = quality = assessment.fit_quality
+        out.setdefault("warnings", []).extend(assessment.warnings)
     if a.select and result.converged:
         with _CtrlC():
             out["model_selection"] = fitters.select_terms(
@@ -373,17 +496,25 @@ def _fit(a) -> int:
             )
     fitters.write_json(a.out, out)
     if a.report:
-        fitters.write_report(a.report, scene, images, result)
+        fitters.write_report(a.report, scene, [im[..., :3] for im in images], result)
     st = result.stats
     print(
         f"{st.status.name} after {st.steps} steps in {st.seconds:.2f} s, "
         f"rmse {st.rmse:.3g}; wrote {a.out}"
     )
-    for w in result.warnings:
+    if quality:
+        print(
+            f"fit quality: {quality['verdict']}: residual rms {quality['residual_rms']:.3g}, "
+            f"noise floor {quality['noise_floor']:.3g}, reduced chi2 "
+            f"{quality['reduced_chi2_vs_floor']:.3g}"
+        )
+    for w in out.get("warnings", result.warnings):
         print(f"warning: {w}", file=sys.stderr)
     if st.status is fitters.Status.interrupted:
         return EXIT_INTERRUPTED
-    return 0 if result.converged else EXIT_NOT_CONVERGED
+    if not result.converged:
+        return EXIT_NOT_CONVERGED
+    return EXIT_POOR_FIT if quality and quality["verdict"] == "poor" else 0
 
 
 def _is_collection(a) -> bool:
@@ -527,7 +658,7 @@ def _bench(a) -> int:
     return 0
 
 
-COMMANDS = {"synth": _synth, "render": _render, "fit": _fit, "bench": _bench}
+COMMANDS = {"synth": _synth, "render": _render, "check": _check, "fit": _fit, "bench": _bench}
 
 
 def main(argv=None) -> int:

@@ -865,3 +865,103 @@ def test_fuzzed_values_fit_or_fail_with_invlight_error(pristine, image_set, data
         assert "\n" not in str(e), str(e)
         return
     json.dumps(result.to_json(), allow_nan=False)
+
+
+# --- trust (issue #12): camera checks, overwrites, fit quality ------------------------------
+
+
+def test_check_prints_a_table_and_passes_a_good_set(image_set, capfd):
+    assert main(["check", str(image_set)]) == 0
+    stdout, stderr = capfd.readouterr()
+    assert "verdict" in stdout and stdout.count(" ok") == 2 and stderr == ""
+
+
+def test_check_names_a_camera_given_as_camera_to_world(image_set, capfd):
+    _edit(
+        image_set,
+        lambda d: d["views"][1].update(view=np.linalg.inv(d["views"][1]["view"]).tolist()),
+    )
+    assert main(["check", str(image_set)]) == 2
+    stdout, stderr = capfd.readouterr()
+    assert "bad" in stdout and "views[1] (images/001.exr)" in stderr and "camera-to-world" in stderr
+    # fit runs the same check first: exit 2, one line, nothing written.
+    _fit_fails(capfd, image_set, ["views[1]", "OpenCV"])
+
+
+@pytest.mark.parametrize(
+    "matrix, words",
+    [
+        (np.diag([-1.0, -1.0, -1.0, 1.0]), "negative determinant"),
+        (np.diag([2.0, 2.0, 2.0, 1.0]), "a scale"),
+        (np.array([[1, 0.3, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), "a shear"),
+    ],
+    ids=["negated", "scaled", "sheared"],
+)
+def test_view_matrices_must_be_rotations(image_set, capfd, matrix, words):
+    _edit(image_set, lambda d: d["views"][1].update(view=(matrix @ d["views"][1]["view"]).tolist()))
+    _fit_fails(capfd, image_set, ["views[1].view", words])
+
+
+def test_synth_refuses_to_overwrite_without_force(tmp_path, capfd):
+    out = tmp_path / "set"
+    argv = ["synth", "--preset", "degenerate", "--size", "16x16", "--views", "1", "--out", out]
+    out.joinpath("images").mkdir(parents=True)
+    out.joinpath("images", "000.exr").write_bytes(b"the user's own")
+    _check_bad_input(capfd, argv, ["000.exr", "exists", "--force"])
+    assert out.joinpath("images", "000.exr").read_bytes() == b"the user's own"
+    assert main([str(a) for a in argv + ["--force"]]) == 0
+    capfd.readouterr()
+    assert out.joinpath("images", "000.exr").read_bytes() != b"the user's own"
+
+
+def test_render_refuses_to_overwrite_without_force(image_set, tmp_path, capfd):
+    out = tmp_path / "rendered"
+    (out / "images").mkdir(parents=True)
+    (out / "images" / "001.exr").write_bytes(b"mine")
+    _check_bad_input(capfd, ["render", image_set, "--out", out], ["001.exr", "--force"])
+    assert (out / "images" / "001.exr").read_bytes() == b"mine"
+    assert main(["render", str(image_set), "--out", str(out), "--force"]) == 0
+
+
+@pytest.mark.parametrize("target", ["mesh.ply", "images/000.exr"])
+def test_fit_out_is_never_an_input(image_set, capfd, target):
+    before = (image_set / target).read_bytes()
+    argv = ["fit", image_set / "scene.json", "--out", image_set / target]
+    _check_bad_input(capfd, argv, ["--out", "is the"])
+    assert (image_set / target).read_bytes() == before
+
+
+def test_fit_report_refuses_to_overwrite(image_set, tmp_path, capfd):
+    report = tmp_path / "report"
+    report.mkdir()
+    (report / "cost.png").write_bytes(b"mine")
+    _fit_fails(capfd, image_set, ["cost.png", "--force"], "--report", report)
+
+
+def test_drop_views_bad_values(image_set, capfd):
+    _fit_fails(capfd, image_set, ["--drop-views 5", "views 0 to 1"], "--drop-views", "5")
+    _fit_fails(capfd, image_set, ["no view has this image"], "--drop-views", "x.exr")
+    _fit_fails(capfd, image_set, ["no view to fit"], "--drop-views", "0,1")
+
+
+def test_fit_writes_quality_and_a_black_view_exits_4(image_set, tmp_path, capfd):
+    out = tmp_path / "good.json"
+    assert main(["fit", str(image_set), "--out", str(out), "--quiet"]) == 0
+    stdout, _ = capfd.readouterr()
+    stats = json.loads(out.read_text())["stats"]
+    assert stats["fit_quality"]["verdict"] == "good" and "fit quality: good" in stdout
+    assert [v["name"] for v in stats["views"]] == ["views[0] (images/000.exr)",
+                                                  "views[1] (images/001.exr)"]
+    assert {"rmse", "pixels", "abs_residual_p99", "floor"} <= stats["views"][0].keys()
+    from invlight import write_image
+
+    write_image(image_set / "images" / "001.exr", np.zeros((24, 24, 3), np.float32))
+    out = tmp_path / "bad.json"
+    assert main(["fit", str(image_set), "--out", str(out), "--quiet"]) == 4
+    _, stderr = capfd.readouterr()
+    assert json.loads(out.read_text())["stats"]["fit_quality"]["verdict"] == "poor"
+    assert "views[1]" in stderr  # the camera check's blank-image warning names it
+    # Leaving the bad view out fits the rest well.
+    argv = ["fit", str(image_set), "--out", str(out), "--quiet", "--drop-views", "1"]
+    assert main(argv) == 0
+    assert json.loads(out.read_text())["stats"]["fit_quality"]["verdict"] == "good"

@@ -308,7 +308,9 @@ def test_writing_over_an_older_set_replaces_it(small_sets, tmp_path):
     make("degenerate", size=(16, 16), views=2).write(folder)
     (folder / "notes.txt").write_text("mine")
     s, _ = small_sets["degenerate"]
-    s.write(folder)
+    with pytest.raises(InvlightError, match="scene.json: exists; synth writes over"):
+        s.write(folder)
+    s.write(folder, force=True)
     assert sorted(p.name for p in (folder / "images").iterdir()) == ["000.exr"]
     assert (folder / "notes.txt").read_text() == "mine"
     assert [x.name for x in tmp_path.iterdir()] == ["set"]
