@@ -25,10 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from invlight._errors import InvlightError
-from invlight._image import write_image
-from invlight._render import render
-from invlight._scene import Scene, View, check_free, save_scene
+from invlight import InvlightError, Scene, View, check_free, render, save_scene, write_image
 
 from ._noise import NoiseSpec, apply_noise, clip, expose, parse_noise
 from ._presets import PRESETS, Preset

@@ -1,4 +1,4 @@
-"""Reading and writing the images of an image set (DESIGN.md section 3).
+"""Reading and writing the images of an image set (docs/scene-format.md).
 
 In memory an image is float32 linear RGB of shape (H, W, 3), row 0 at the top, or RGBA
 (H, W, 4) when asked for alpha and the file has it (alpha is coverage in [0, 1], never
