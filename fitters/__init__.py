@@ -11,7 +11,14 @@ from ._fit import TOLERANCES as TOLERANCES
 from ._fit import fit as fit
 from ._many import SetError as SetError
 from ._many import SetFit as SetFit
+from ._many import completed as completed
+from ._many import content_hash as content_hash
+from ._many import exit_code as exit_code
+from ._many import expand_inputs as expand_inputs
 from ._many import fit_many as fit_many
+from ._many import set_names as set_names
+from ._many import summary_row as summary_row
+from ._many import write_summary as write_summary
 from ._params import Parameter as Parameter
 from ._params import free_parameters as free_parameters
 from ._params import with_values as with_values

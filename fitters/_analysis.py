@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._params import jacobian_blocks
-from ._solvers import jacobian
+from ._solvers import gram
 
 __all__ = [
     "Analysis",
@@ -137,13 +137,12 @@ def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
 
 @eqx.filter_jit
 def value_gram(residuals, values, problem, smoothing):
-    """(JᵀJ and Jᵀr at spot edge `smoothing`, the exact edge's sum of squared residuals,
-    their number) of `residuals` (a Residuals) at `values`."""
-    rs, J = jacobian(
+    """(JᵀJ and Jᵀr at spot edge `smoothing`, the residuals on GL's exact edge) of
+    `residuals` (a Residuals) at `values`."""
+    _, G, g = gram(
         lambda v: residuals(v, problem, smoothing), values, jacobian_blocks(residuals.params)
     )
-    r = residuals(values, problem, jnp.zeros_like(smoothing))
-    return J.T @ J, J.T @ rs, r @ r, r.size
+    return G, g, residuals(values, problem, jnp.zeros_like(smoothing))
 
 
 @eqx.filter_jit
@@ -175,9 +174,16 @@ class Analysis:
     correlation: np.ndarray  # (n, n) over every free scalar; NaN rows for held ones
     undetermined: frozenset[int]  # members of a gauge found at the solution
     warnings: tuple[str, ...]
-    rss: float  # the sum of squared residuals (GL's exact edge)
-    m: int  # their number
+    residuals: np.ndarray  # (m,): on GL's exact edge, linear loss
     reduced_chi2: float  # rss / (m - n)
+
+    @property
+    def rss(self) -> float:
+        return float(self.residuals @ self.residuals)
+
+    @property
+    def m(self) -> int:
+        return self.residuals.size
 
 
 def analyse(residuals, values, problem, active, smoothing, resolution, names) -> Analysis:
@@ -191,8 +197,8 @@ def analyse(residuals, values, problem, active, smoothing, resolution, names) ->
     """
     params = residuals.params
     v = jnp.asarray(values)
-    G, _, rss, m = value_gram(residuals, v, problem, jnp.asarray(smoothing))
-    G = np.asarray(G)
+    G, _, r = value_gram(residuals, v, problem, jnp.asarray(smoothing))
+    G, r = np.asarray(G), np.asarray(r)
     cut = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
     if cut:
         # Everything but the cutoffs on GL's exact edge: the smoothed edge's tails light
@@ -201,7 +207,7 @@ def analyse(residuals, values, problem, active, smoothing, resolution, names) ->
         G_exact[cut, :], G_exact[:, cut] = G[cut, :], G[:, cut]
         G = G_exact
     active = list(active)
-    G, rss, m = G[np.ix_(active, active)], float(rss), int(m)
+    G, rss, m = G[np.ix_(active, active)], float(r @ r), r.size
     # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).
     undetermined, warnings = set(), []
     for g in find_gauges(G, [names[i] for i in active]):
@@ -219,4 +225,4 @@ def analyse(residuals, values, problem, active, smoothing, resolution, names) ->
     correlation[np.ix_(active, active)] = cov / np.outer(
         np.where(sd > 0, sd, 1), np.where(sd > 0, sd, 1)
     )
-    return Analysis(stderr, correlation, frozenset(undetermined), tuple(warnings), rss, m, sigma2)
+    return Analysis(stderr, correlation, frozenset(undetermined), tuple(warnings), r, sigma2)

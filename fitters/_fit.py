@@ -18,6 +18,7 @@ from invlight import InvlightError, Scene, gbuffers, load_images, load_scene
 from ._analysis import analyse, information_criteria, value_gram
 from ._params import Parameter, all_groups, free_parameters, with_values
 from ._problem import LOSSES, Residuals, make_problem
+from ._quality import Assessment, assess_problem
 from ._result import FitResult, Progress, Stats, Status
 from ._solve import SPOT_SCHEDULE, Settings, plan, solve, values_of
 from ._solvers import SOLVERS
@@ -118,7 +119,9 @@ def fit(
             resolution,
             [p.name for p in params],
         )
+        quality = assess_problem(scene, whole, analysis.residuals, len(begin.active))
         return _result(
+            quality,
             scene,
             params,
             values,
@@ -183,7 +186,17 @@ def _reporter(callback, t0):
 
 
 def _result(
-    scene, params: list[Parameter], values, begin, solution, analysis, settings, mode, groups, t0
+    quality: Assessment,
+    scene,
+    params: list[Parameter],
+    values,
+    begin,
+    solution,
+    analysis,
+    settings,
+    mode,
+    groups,
+    t0,
 ) -> FitResult:
     undetermined = begin.undetermined | analysis.undetermined
     table = [
@@ -222,8 +235,10 @@ def _result(
         step_seconds=float(np.median(solution.step_seconds)) if solution.step_seconds else None,
         mode=mode,
         free=list(groups),
+        views=quality.views,
+        fit_quality=quality.fit_quality,
     )
-    warnings = list(begin.warnings) + list(analysis.warnings)
+    warnings = list(begin.warnings) + list(analysis.warnings) + list(quality.warnings)
     if solution.status is not Status.converged:
         warnings.append(
             f"the solver stopped before converging ({solution.status.name}) after "

@@ -45,8 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
-from invlight import InvlightError
-from invlight._scene import Scene, scene_to_dict
+from invlight import InvlightError, Scene, scene_to_dict
+
+from ._params import parse_name
 
 __all__ = ["FINAL", "SetError", "SetFit", "fit_many", "expand_inputs", "set_names"]
 
@@ -259,14 +260,8 @@ def _compile_key(scene: Scene, free, hold) -> str | None:
     held = set(hold or ())
     d = scene_to_dict(scene)
     for group in groups:
-        parts = group.split(".")
-        if parts[0] == "material":
-            record = d["material"]
-        elif parts[0] == "light_model":
-            record = d["light_model"]
-        else:
-            record = d["lights"][int(parts[1])]
-        field = parts[-1]
+        kind, light, field, _ = parse_name(group)
+        record = d["lights"][light] if kind == "lights" else d[kind]
         value = record[field]
         if isinstance(value, list):
             record[field] = [v if f"{group}[{k}]" in held else None for k, v in enumerate(value)]
@@ -315,7 +310,7 @@ def _fit_one(job: dict) -> dict:
     try:
         _init_worker()
         import fitters
-        from invlight._scene import check_free, load_images, load_scene
+        from invlight import check_free, load_images, load_scene
 
         options = dict(job["options"])
         scene = job["scene"] if job["scene"] is not None else load_scene(job["path"])
@@ -575,9 +570,9 @@ def write_summary(out_dir, rows: list[dict], **extra) -> tuple[Path, Path]:
     import csv
     import io
 
-    from invlight._image import write_atomically
+    from invlight import write_atomically
 
-    from fitters import write_json
+    from ._result import write_json
 
     out_dir = Path(out_dir)
     params: list[str] = []

@@ -18,7 +18,16 @@ from invlight import Frames, InvlightError, prepare, shade_frames
 
 from ._params import records
 
-__all__ = ["LOSSES", "Problem", "Residuals", "make_problem", "predicted", "residuals"]
+__all__ = [
+    "LOSSES",
+    "Problem",
+    "Residuals",
+    "clips_at_one",
+    "make_problem",
+    "predicted",
+    "residuals",
+    "split_views",
+]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -30,6 +39,7 @@ class Problem(eqx.Module):
     observed: list[jax.Array]  # (K, 3) per view
     censored: list[jax.Array]  # (K, 3) bool per view
     weights: list[jax.Array]  # () sqrt of each view's weight
+    pixels: list[jax.Array]  # (K,) per view: the flat pixel index (row * W + column)
 
 
 _INTEGER_FILES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -59,7 +69,7 @@ def make_problem(
     if len(weights) != len(scene.views) or any(not (w >= 0) for w in weights):
         raise InvlightError(f"weights: need one weight >= 0 per view; got {weights}")
     rng = np.random.default_rng(seed)
-    observed, censored, keep = [], [], []
+    observed, censored, keep, pixels = [], [], [], []
     for i, (gb, image, view) in enumerate(zip(gbufs, images, scene.views)):
         image = np.asarray(image)
         if image.shape not in ((view.height, view.width, 3), (view.height, view.width, 4)):
@@ -83,12 +93,25 @@ def make_problem(
         k = rng.random(len(obs)) < subsample if subsample < 1.0 else np.ones(len(obs), bool)
         k &= opaque
         keep.append(k)
+        pixels.append(jnp.asarray(np.asarray(gb.pixel)[k], jnp.int32))
         observed.append(jnp.asarray(obs[k], dtype))
         censored.append(jnp.asarray((obs[k] >= 1.0) & clips_at_one(scene, i)))
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     frames = prepare(scene, mode, dtype, gbufs, keep)
-    return Problem(frames, observed, censored, [jnp.asarray(np.sqrt(w), dtype) for w in weights])
+    weights = [jnp.asarray(np.sqrt(w), dtype) for w in weights]
+    return Problem(frames, observed, censored, weights, pixels)
+
+
+def split_views(problem: Problem, r) -> list[np.ndarray]:
+    """The flat vector of `residuals` (linear loss) as one (K_i, 3) array per view, without
+    the views' weights (NaN for a view of weight 0)."""
+    r = np.asarray(r, np.float64).reshape(-1, 3)
+    per_view = np.split(r, np.cumsum([len(o) for o in problem.observed])[:-1])
+    return [
+        v / float(w) if float(w) > 0 else np.full_like(v, np.nan)
+        for v, w in zip(per_view, problem.weights)
+    ]
 
 
 def predicted(material, lights, light_model, problem: Problem, spot_smoothing=None):

@@ -100,8 +100,7 @@ def noise_floor(scene, i: int, observed, *, sigma: float | None = None) -> float
     The bit depth is read from the image file's header; without the file (images given in
     memory) it goes by the extension: PNG and JPEG 8, TIFF 16, EXR float.
     """
-    from invlight import InvlightError
-    from invlight._image import image_bits
+    from invlight import InvlightError, image_bits
 
     view = scene.views[i]
     try:
@@ -296,6 +295,20 @@ def assess(
         "outlier_views": outliers,
     }
     return Assessment(views, quality, warnings)
+
+
+def assess_problem(scene, problem, r, n_params: int = 0) -> Assessment:
+    """`assess` of a fit's residuals `r` (the flat, linear-loss vector of `residuals` on
+    `problem`, every covered pixel) against each view's `noise_floor`; views are named
+    "views[i] (image)"."""
+    from ._problem import split_views
+
+    residuals = split_views(problem, r)
+    floors = [noise_floor(scene, i, np.asarray(o)) for i, o in enumerate(problem.observed)]
+    names = [f"views[{i}] ({v.image})" for i, v in enumerate(scene.views)]
+    pixels = [np.asarray(p) for p in problem.pixels]
+    widths = [v.width for v in scene.views]
+    return assess(residuals, floors, names, pixels=pixels, widths=widths, n_params=n_params)
 
 
 def assess_fit(scene, images, gbufs, fitted_scene, *, mode=None, n_params: int = 0) -> Assessment:

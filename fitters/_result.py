@@ -63,6 +63,10 @@ class Stats:
     step_seconds: float | None  # the median step
     mode: str  # "vertex" or "fragment" shading
     free: list[str]  # the free groups
+    # Goodness of fit (`fitters/_quality.py`): per view rmse, pixels, residual percentiles
+    # and noise; and the verdict, {"verdict": "good" | "poor", "reason", "noise_floor", ...}.
+    views: list[dict] = dataclasses.field(default_factory=list)
+    fit_quality: dict = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)

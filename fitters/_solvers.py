@@ -66,27 +66,39 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2
     raise InvlightError(f"solver: unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
 
 
-def jacobian(f, y, blocks=None):
-    """(f(y), J) for f of a flat vector y, or, with `blocks` (tuples of indices covering
-    y), of the sequence of y's scalars: each block is differentiated on its own with the
-    other entries constant, so tangents are formed only where the block reaches."""
-    if blocks is None:
-        J, r = jax.jacfwd(lambda y_: (f(y_),) * 2, has_aux=True)(y)
-        return r, J
+def _rows(f, y, block):
+    """(f(y), the Jacobian's rows for the entries `block` of y, (len(block), m)): forward
+    mode, one tangent per entry, with the other entries constant (so tangents are formed
+    only where the block reaches) and rows, not columns, coming out (no transpose)."""
     n = y.shape[0]
-    columns = [None] * n
-    for block in blocks:
 
-        def f_block(yb, block=block):
-            ys = [y[k] for k in range(n)]
-            for j, k in enumerate(block):
-                ys[k] = yb[j]
-            return f(ys)
-
-        Jb = jax.jacfwd(f_block)(y[jnp.array(block)])
+    def f_block(yb):
+        ys = [y[k] for k in range(n)]
         for j, k in enumerate(block):
-            columns[k] = Jb[:, j]
-    return f([y[k] for k in range(n)]), jnp.stack(columns, axis=1)
+            ys[k] = yb[j]
+        return f(ys)
+
+    basis = jnp.eye(len(block), dtype=y.dtype)
+    push = lambda t: jax.jvp(f_block, (y[jnp.array(block)],), (t,))  # noqa: E731
+    return jax.vmap(push, out_axes=(None, 0))(basis)
+
+
+def gram(f, y, blocks):
+    """(f(y), JᵀJ, Jᵀr) for f of the sequence of y's scalars, J differentiated by
+    `blocks` (tuples of indices covering y): JᵀJ from the blocks' rows, block by block,
+    so that no m x n Jacobian is assembled."""
+    n = y.shape[0]
+    parts = [(jnp.array(b), *_rows(f, y, b)) for b in blocks]
+    r = parts[-1][1]
+    G = jnp.zeros((n, n), y.dtype)
+    g = jnp.zeros(n, y.dtype)
+    for i, (bi, _, Ji) in enumerate(parts):
+        g = g.at[bi].set(Ji @ r)
+        for bj, _, Jj in parts[i:]:
+            Gij = Ji @ Jj.T
+            G = G.at[bi[:, None], bj[None, :]].set(Gij)
+            G = G.at[bj[:, None], bi[None, :]].set(Gij.T)
+    return r, G, g
 
 
 def _small_change(rtol, atol, norm, y, y_diff, f, f_diff):
@@ -118,9 +130,10 @@ def _cond(pred, true_fun, false_fun, operand):
 
 def gauss_newton(fn, y, args):
     """(cost, gradient Jᵀr, Gauss-Newton Hessian JᵀJ) of the residual function fn at y.
-    An `fn` with a `blocks` attribute is differentiated by blocks (see `jacobian`)."""
-    r, J = jacobian(lambda y_: fn(y_, args)[0], y, getattr(fn, "blocks", None))
-    return 0.5 * jnp.sum(r * r), J.T @ r, J.T @ J
+    An `fn` with a `blocks` attribute is differentiated by blocks (see `gram`)."""
+    blocks = getattr(fn, "blocks", None) or (tuple(range(y.shape[0])),)
+    r, G, g = gram(lambda y_: fn(y_, args)[0], y, blocks)
+    return 0.5 * jnp.sum(r * r), g, G
 
 
 class _State(eqx.Module):

@@ -9,6 +9,7 @@ from ._camera import perspective as perspective
 from ._check import ViewCheck as ViewCheck
 from ._check import check_cameras as check_cameras
 from ._errors import InvlightError as InvlightError
+from ._image import image_bits as image_bits
 from ._image import read_image as read_image
 from ._image import write_atomically as write_atomically
 from ._image import write_image as write_image

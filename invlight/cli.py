@@ -148,6 +148,12 @@ def _parser() -> argparse.ArgumentParser:
         help="also compare nested models (without specular, spot exponent, k1, k2) by BIC",
     )
     f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use JAX's persistent compilation cache (default: on, in "
+        "$INVLIGHT_CACHE_DIR or ~/.cache/invlight/xla; INVLIGHT_NO_CACHE=1 also turns it off)",
+    )
     # The progress bar even when stderr is not a terminal (for tests and log files).
     f.add_argument("--progress", action="store_true", help=argparse.SUPPRESS)
 
@@ -434,6 +440,7 @@ def _fit(a) -> int:
     if a.report:
         _check_writable(a.report, "--report", "folder")
     jax.config.update("jax_enable_x64", True)
+    _compilation_cache(a)
     scene = load_scene(scene_path)
     _protect_inputs(a.out, scene, scene_path)
     images = load_images(scene)
@@ -472,15 +479,7 @@ def _fit(a) -> int:
             **options,
         )
     out = result.to_json()
-    quality = out["stats"].get("fit_quality")
-    if quality is None and result.converged:  # until fitters.fit assesses the fit itself
-        from fitters._quality import assess_fit
-
-        n_free = sum(not p.get("held", False) for p in out.get("parameters", []))
-        assessment = assess_fit(scene, images, gbufs, result.scene, mode=a.mode, n_params=n_free)
-        out["stats"]["views"] = assessment.views
-        out["stats"]["fit_quality"] = quality = assessment.fit_quality
-        out.setdefault("warnings", []).extend(assessment.warnings)
+    quality = result.stats.fit_quality
     if a.select and result.converged:
         with _CtrlC():
             out["model_selection"] = fitters.select_terms(
@@ -508,13 +507,22 @@ def _fit(a) -> int:
             f"noise floor {quality['noise_floor']:.3g}, reduced chi2 "
             f"{quality['reduced_chi2_vs_floor']:.3g}"
         )
-    for w in out.get("warnings", result.warnings):
+    for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if st.status is fitters.Status.interrupted:
         return EXIT_INTERRUPTED
     if not result.converged:
         return EXIT_NOT_CONVERGED
     return EXIT_POOR_FIT if quality and quality["verdict"] == "poor" else 0
+
+
+def _compilation_cache(a) -> None:
+    """JAX's persistent compilation cache on, unless --no-cache (or INVLIGHT_NO_CACHE)."""
+    from ._cache import enable_compilation_cache
+
+    problem = None if a.no_cache else enable_compilation_cache()
+    if problem:
+        print(f"warning: {problem}", file=sys.stderr)
 
 
 def _is_collection(a) -> bool:
@@ -526,7 +534,9 @@ def _is_collection(a) -> bool:
     try:
         if not a.scene[0].exists():
             return glob.has_magic(text)
-        return a.scene[0].is_dir() and not (a.scene[0] / "scene.json").is_file()
+        # A folder holding a scene.json (even a broken one) is one set: its errors are
+        # the single fit's to report.
+        return a.scene[0].is_dir() and not (a.scene[0] / "scene.json").exists()
     except OSError:  # e.g. a name too long: the single fit reports it
         return False
 
@@ -538,7 +548,6 @@ def _fit_many(a) -> int:
     import time
 
     import fitters
-    from fitters import _many as many
 
     t0 = time.perf_counter()
     if a.out.suffix.lower() == ".json":
@@ -549,8 +558,8 @@ def _fit_many(a) -> int:
     _check_writable(a.out, "--out", "folder")
     if a.report:
         raise InvlightError("--report: not available for several image sets")
-    items = many.expand_inputs(a.scene)
-    names = many.set_names(items)
+    items = fitters.expand_inputs(a.scene)
+    names = fitters.set_names(items)
     options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
     if a.dtype:
         options["dtype"] = a.dtype
@@ -567,9 +576,9 @@ def _fit_many(a) -> int:
     todo = []
     for item, name in zip(items, names):
         fit_path = a.out / name / "fit.json"
-        done = many.completed(fit_path, many.content_hash(item)) if a.resume else None
+        done = fitters.completed(fit_path, fitters.content_hash(item)) if a.resume else None
         if done is not None:
-            rows[name] = many.summary_row(name, item, done, resumed=True, fit_path=fit_path)
+            rows[name] = fitters.summary_row(name, item, done, resumed=True, fit_path=fit_path)
         else:
             todo.append((item, name))
 
@@ -610,12 +619,12 @@ def _fit_many(a) -> int:
             fit_path = a.out / r.name / "fit.json"
             if isinstance(r, fitters.SetFit):
                 fitters.write_json(fit_path, r.fit)
-                rows[r.name] = many.summary_row(r.name, item, r, fit_path=fit_path)
+                rows[r.name] = fitters.summary_row(r.name, item, r, fit_path=fit_path)
                 if not r.converged:
                     failures += 1
                     say(f"{r.status}: {r.name}: {r.stats.get('steps')} steps; wrote {fit_path}")
             else:
-                rows[r.name] = many.summary_row(r.name, item, r)
+                rows[r.name] = fitters.summary_row(r.name, item, r)
                 failures += 1
                 say(f"{'error' if r.status == 'bad_input' else r.status}: {r.name}: {r.message}")
             bar.set_postfix_str(f"{failures} failed" if failures else "", refresh=False)
@@ -630,7 +639,7 @@ def _fit_many(a) -> int:
         bar.close()
     ordered = [rows[n] for n in names if n in rows]
     unfinished = [n for n in names if n not in rows]
-    csv_path, _ = many.write_summary(
+    csv_path, _ = fitters.write_summary(
         a.out, ordered, interrupted=interrupted, unfinished=unfinished,
         seconds=time.perf_counter() - t0,
     )  # fmt: skip
@@ -647,14 +656,27 @@ def _fit_many(a) -> int:
     if interrupted:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    return many.exit_code(row["status"] for row in ordered)
+    return fitters.exit_code(row["status"] for row in ordered)
 
 
 def _bench(a) -> int:
-    _check_writable(a.out, "--out", "either")
-    from fitters import bench
+    """Runs the benchmark of the source checkout this package sits in (benchmarks/bench)."""
+    import fitters
 
-    bench.main(a.out, quick=a.quick)
+    folder = Path(fitters.__file__).resolve().parents[1] / "benchmarks"
+    if not (folder / "bench" / "__init__.py").is_file():
+        raise InvlightError(
+            "bench: the benchmark ships with the source checkout, not the installed package; "
+            "clone the repository and install it from there (`pip install -e '.[bench]'`), "
+            "then run `invlight bench` (or `python -m bench` in benchmarks/)"
+        )
+    _check_writable(a.out, "--out", "either")
+    sys.path.insert(0, str(folder))
+    try:
+        import bench
+    except ImportError as e:
+        raise InvlightError(f"bench: needs the bench extra, `pip install -e '.[bench]'` ({e})")
+    bench.main(a.out, "quick" if a.quick else "full")
     return 0
 
 
