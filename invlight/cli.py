@@ -28,6 +28,17 @@ EXIT_INTERRUPTED = 130
 EXIT_POOR_FIT = 4  # fitted, but the model does not explain the images
 
 
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Help with each option's default shown, where it has one worth saying."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        unsaid = action.default is None or action.default is False
+        if not unsaid and action.default != argparse.SUPPRESS and "default" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2, like every other bad input
         raise InvlightError(f"{self.prog}: {message}")
@@ -87,54 +98,129 @@ def _fractions(text: str) -> tuple[float, ...]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="invlight", description=__doc__.split("\n")[0])
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    from fitters import QUALITIES, SOLVERS  # (every command imports them anyway)
+
+    from ._scene import SHADINGS
+
+    p = _Parser(prog="invlight", description=__doc__.split("\n")[0], formatter_class=_Help)
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    command = lambda name, text: sub.add_parser(  # noqa: E731
+        name, help=text, description=text, formatter_class=_Help
+    )
 
-    s = sub.add_parser("synth", help="write a synthetic image set with its truth")
-    s.add_argument("--preset")
-    s.add_argument("--list", action="store_true", help="list the presets")
-    s.add_argument("--out", type=Path)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--noise", default="none", help="none, gaussian:SIGMA, poisson:PHOTONS, ...")
-    s.add_argument("--format", choices=("exr", "png", "tiff"))
-    s.add_argument("--views", type=int)
-    s.add_argument("--size", type=_size, help="WxH")
-    s.add_argument("--shading", choices=("fragment", "vertex"))
-    s.add_argument("--force", action="store_true", help="write over existing files")
+    s = command("synth", "write a synthetic image set (scene.json, mesh, images, truth.json)")
+    s.add_argument("--preset", help="the preset's name (see --list)")
+    s.add_argument("--list", action="store_true", help="list the presets, one a line")
+    s.add_argument("--out", type=Path, help="the folder to write the set into")
+    s.add_argument("--seed", type=int, default=0, help="seed of the start's perturbation and noise")
+    s.add_argument(
+        "--noise",
+        default="none",
+        help="the camera's noise, a comma-separated list of: none, gaussian:SIGMA (linear "
+        "units), poisson:PHOTONS, exposure:SCALE, bits:8|16, ldr|hdr, linear|srgb "
+        "(e.g. poisson:1000,srgb)",
+    )
+    s.add_argument(
+        "--format", choices=("exr", "png", "tiff"), help="image files (default: the preset's)"
+    )
+    s.add_argument("--views", type=int, help="number of views (default: the preset's)")
+    s.add_argument("--size", type=_size, help="image size in pixels, WxH (default: the preset's)")
+    s.add_argument("--shading", choices=SHADINGS, help="shading mode (default: the preset's)")
+    s.add_argument("--force", action="store_true", help="write over existing files in --out")
 
-    r = sub.add_parser("render", help="render every view of a scene")
-    r.add_argument("scene", type=Path)
-    r.add_argument("--out", type=Path, required=True)
-    r.add_argument("--mode", choices=("fragment", "vertex"))
+    r = command("render", "render every view of a scene with its parameters")
+    r.add_argument("scene", type=Path, help="scene.json, or the image set's folder")
+    r.add_argument(
+        "--out", type=Path, required=True, help="folder: each view goes to OUT/<its image path>"
+    )
+    r.add_argument("--mode", choices=SHADINGS, help="shading mode (default: the scene's)")
     r.add_argument("--force", action="store_true", help="write over existing images")
 
-    c = sub.add_parser("check", help="check each view's camera against its image")
-    c.add_argument("scene", type=Path)
+    c = command("check", "check each view's camera against its image (no fit)")
+    c.add_argument("scene", type=Path, help="scene.json, or the image set's folder")
 
-    f = sub.add_parser("fit", help="fit the free parameters of a scene to its images")
+    f = command("fit", "fit the free parameters of a scene (or a collection) to its images")
+    f.epilog = (
+        "examples:\n"
+        "  invlight fit sets/a --out a.json                 one set (its folder or scene.json)\n"
+        "  invlight fit sets/a --out a.json --quality fast  float32, coarse-to-fine\n"
+        "  invlight fit 'sets/*' --out fits/ --jobs 2       a collection, two workers\n"
+        "exit codes: 0 fitted and the model explains the images; 2 bad input (one line on\n"
+        "stderr); 3 not converged; 4 fitted, but the model does not explain the images\n"
+        "(FIT.json's stats.fit_quality says why); 130 interrupted; 1 internal error.\n"
+        "FIT.json is written for 0, 3, 4 and 130."
+    )
     f.add_argument("scene", type=Path, nargs="+", help="scene files, set folders or globs")
-    f.add_argument("--out", type=Path, required=True)
+    f.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="FIT.json for one set; a folder for a collection (<set>/fit.json, summary.csv/json)",
+    )
     # Collections (several scenes, a glob, a folder of sets, or any of these three flags):
     # --out is a folder of <set>/fit.json and summary.csv / summary.json.
-    f.add_argument("--jobs", type=_positive, help="local worker processes (default: cores)")
-    f.add_argument("--scheduler", metavar="ADDRESS", help="run on this Dask scheduler")
-    f.add_argument("--resume", action="store_true", help="skip sets whose fit.json is done")
-    f.add_argument("--solver", choices=("lm", "dogleg", "gn", "bfgs", "adam"), default="lm")
-    f.add_argument("--quality", choices=("fast", "balanced", "accurate"))
-    f.add_argument("--dtype", choices=("float32", "float64"))
+    f.add_argument(
+        "--jobs",
+        type=_positive,
+        help="a collection's local worker processes (default: the number of cores)",
+    )
+    f.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="fit a collection on the Dask cluster of this scheduler (host:port)",
+    )
+    f.add_argument(
+        "--resume",
+        action="store_true",
+        help="skip sets whose fit.json is complete and made from the same files",
+    )
+    f.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default="lm",
+        help="Levenberg-Marquardt, Dogleg, Gauss-Newton, BFGS or Adam",
+    )
+    f.add_argument(
+        "--quality",
+        choices=QUALITIES,
+        help="a speed/accuracy preset: fast = float32 on 1/16 then 1/4 of the pixels, "
+        "balanced = float32, accurate = float64 (the default fit)",
+    )
+    f.add_argument(
+        "--dtype",
+        choices=("float32", "float64"),
+        help="the solve's working precision (default float64; the analysis is always float64)",
+    )
     f.add_argument(
         "--subsample",
         type=_fractions,
         metavar="F[,F...]",
-        help="fit on this fraction of the covered pixels; a list is a coarse-to-fine schedule",
+        help="fit on this fraction of the covered pixels; an ascending list is a "
+        "coarse-to-fine schedule (default 1: every pixel)",
     )
-    f.add_argument("--free", nargs="+", help="parameter groups, or 'auto'")
-    f.add_argument("--max-steps", type=_steps, default=400)
-    f.add_argument("--mode", choices=("fragment", "vertex"))
-    f.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear")
-    f.add_argument("--loss-scale", type=_scale, default=0.05)
-    f.add_argument("--report", type=Path, help="write per-view PNGs and a cost plot here")
+    f.add_argument(
+        "--free",
+        nargs="+",
+        metavar="GROUP",
+        help="parameter groups to fit, e.g. material.diffuse lights.0.attenuation, or 'auto' "
+        "(everything the images determine); default: the scene's `free`",
+    )
+    f.add_argument("--max-steps", type=_steps, default=400, help="solver steps at most, all stages")
+    f.add_argument("--mode", choices=SHADINGS, help="shading mode (default: the scene's)")
+    f.add_argument(
+        "--loss",
+        choices=("linear", "huber", "cauchy"),
+        default="linear",
+        help="robust loss of the residuals (huber or cauchy for views that do not fit)",
+    )
+    f.add_argument(
+        "--loss-scale",
+        type=_scale,
+        default=0.05,
+        help="residual (linear colour units) where huber/cauchy start to discount",
+    )
+    f.add_argument("--report", type=Path, help="folder: per-view PNGs and a cost plot")
     f.add_argument("--force", action="store_true", help="--report may write over files")
     f.add_argument(
         "--drop-views",
@@ -147,7 +233,7 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also compare nested models (without specular, spot exponent, k1, k2) by BIC",
     )
-    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.add_argument("--quiet", action="store_true", help="no progress display")
     f.add_argument(
         "--no-cache",
         action="store_true",
@@ -157,9 +243,11 @@ def _parser() -> argparse.ArgumentParser:
     # The progress bar even when stderr is not a terminal (for tests and log files).
     f.add_argument("--progress", action="store_true", help=argparse.SUPPRESS)
 
-    b = sub.add_parser("bench", help="the speed/accuracy benchmark")
-    b.add_argument("--out", type=Path, required=True)
-    b.add_argument("--quick", action="store_true")
+    b = command("bench", "the speed/accuracy benchmark (from a source checkout)")
+    b.add_argument(
+        "--out", type=Path, required=True, help="folder: results.json, results.md, tradeoff.png"
+    )
+    b.add_argument("--quick", action="store_true", help="the quick run (about 3 minutes)")
     return p
 
 
