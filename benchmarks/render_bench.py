@@ -17,9 +17,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 
+import invlight  # noqa: E402
 from invlight import Light, LightModel, Material, look_at, orbit, perspective  # noqa: E402
-from invlight._gbuffer import gbuffer  # noqa: E402
-from invlight._render import gbuffers, prepare, render  # noqa: E402
+
+gbuffers, prepare, render = invlight.gbuffers, invlight.prepare, invlight.render
 
 
 def median_time(f, repeats=5):
@@ -35,8 +36,11 @@ def main():
     print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
     big = trimesh.creation.uv_sphere(count=[158, 158])  # ~99k triangles
     view, proj = look_at((0, 0, 3), (0, 0, 0)), perspective(45, 1, 0.5, 10)
-    gbuffer(big, view, proj, 512, 512)  # builds embree's index once
-    t = median_time(lambda: gbuffer(big, view, proj, 512, 512))
+    one = SimpleNamespace(mesh=big, vertex_normals=np.asarray(big.vertex_normals),
+                          views=[SimpleNamespace(view=view, projection=proj, width=512,
+                                                 height=512)])  # fmt: skip
+    gbuffers(one)  # builds embree's index once
+    t = median_time(lambda: gbuffers(one))
     print(f"G-buffer, 512x512 view, {len(big.faces)} triangles: {t * 1e3:.0f} ms (target < 500)")
 
     mesh = trimesh.creation.icosphere(subdivisions=5)  # 20k faces
