@@ -1,9 +1,19 @@
 """Throughput of `invlight.shade`, in point-light evaluations per second (N points x L lights / s).
 
-Headline: the general path, with every record passed to `jax.jit` as an argument (traced), so
-no term is specialised away.  One extra row shows the specialised path of a simple scene
-(records closed over as constants).  Compile time (trace + lower + compile) is reported
-separately from the median of repeated runs (at least 5; more while they fit in ~1.5 s).
+Headline (issue #11): 10^6 points, one positional spotlight with attenuation, local viewer,
+every record passed to `jax.jit` as an argument (traced: the general path, nothing
+specialised away), float32 and float64.  Timed in interleaved rounds, medians reported:
+
+- the (N, 3) array-of-structures kernel `shade` was before (`benchmarks/_shade_aos.py`);
+- `invlight.shade`, the public (N, 3) -> (N, 3) API over the structure-of-arrays kernel;
+- `invlight._shade.shade_soa`, the kernel itself ((x, y, z) in, (r, g, b) out, (N,) each);
+- the memory bound: one XLA add over the same bytes (6N floats read, 3N written).
+
+Then the forward evaluation of a vertex-mode fit's residuals and its Gauss-Newton products
+(spot_sphere, 8 views at 128x128), and the older table: the general path over sizes and light
+counts (infinite viewer), and the specialised path of a simple scene (records closed over as
+constants).  Compile time (trace + lower + compile) is reported separately from the median
+of repeated runs (at least 5; more while they fit in ~1.5 s).
 
     python benchmarks/shade_throughput.py [--quick] [--json PATH]
 """
@@ -20,6 +30,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import invlight
+from invlight._shade import shade_soa
+
+try:
+    from _shade_aos import shade as shade_aos
+except ImportError:  # run from elsewhere
+    from benchmarks._shade_aos import shade as shade_aos
 
 jax.config.update("jax_enable_x64", True)  # both float32 and float64 rows
 
@@ -31,7 +47,8 @@ GENERAL = (
 SIMPLE = "specialised path (records concrete): one directional light, no specular"
 BUDGET_S = 1.5  # target wall time of the timed repeats of one cell
 MIN_REPEATS = 5
-TARGET = 40.0  # M point-lights/s, float32, 1e6 points, 1 light, general path (the issue's)
+TARGET = 100.0  # M point-lights/s, float32, 1e6 points, 1 spotlight, local viewer, traced
+ROUNDS = 15  # interleaved rounds of the headline comparison (--quick: 7)
 
 
 def points(n, dtype, seed=0):
@@ -68,6 +85,113 @@ def general_scene(n_lights):
             )
         )
     return material, lights, invlight.LightModel()
+
+
+def spot_scene():
+    """The headline scene: one positional spotlight with attenuation, local viewer."""
+    material, lights, _ = general_scene(1)
+    return material, lights, invlight.LightModel(local_viewer=True)
+
+
+def interleaved(cells, rounds):
+    """{name: (median s, min s)} of compiled functions timed in interleaved rounds, so that
+    a shared machine's load falls on every cell alike."""
+    times = {name: [] for name in cells}
+    for fn, args in cells.values():
+        jax.block_until_ready(fn(*args))
+    for _ in range(rounds):
+        for name, (fn, args) in cells.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[name].append(time.perf_counter() - t0)
+    return {name: (statistics.median(t), min(t)) for name, t in times.items()}
+
+
+def headline(n, rounds):
+    """The issue's comparison at `n` points: rows of (dtype, path, median ms, M/s)."""
+    rows = []
+    for dtype in (jnp.float32, jnp.float64):
+        P, N = points(n, dtype)
+        Ps, Ns = tuple(P[:, i] for i in range(3)), tuple(N[:, i] for i in range(3))
+        scene = cast(spot_scene(), dtype)
+        x = jnp.ones(6 * n, dtype)
+
+        def compiled(fn, *args):
+            return jax.jit(fn).lower(*args).compile(), args
+
+        cells = {
+            "memory bound (XLA add, same bytes)": compiled(lambda x: x[: 3 * n] + x[3 * n :], x),
+            "before: (N, 3) kernel": compiled(lambda P, N, *r: shade_aos(P, N, *r), P, N, *scene),
+            "invlight.shade, (N, 3) API": compiled(
+                lambda P, N, *r: invlight.shade(P, N, *r), P, N, *scene
+            ),
+            "shade_soa, SoA kernel": compiled(lambda P, N, *r: shade_soa(P, N, *r), Ps, Ns, *scene),
+        }
+        for path, (median_s, min_s) in interleaved(cells, rounds).items():
+            rows.append(
+                dict(
+                    dtype=np.dtype(dtype).name,
+                    points=n,
+                    lights=1,
+                    path=path,
+                    median_ms=1e3 * median_s,
+                    min_ms=1e3 * min_s,
+                    mpl_per_s=n / median_s / 1e6,
+                )
+            )
+    return rows
+
+
+def fit_rows(rounds):
+    """Vertex-mode residuals (forward) and J^T J, J^T r from one forward-mode pass over 14
+    scalars (material ambient, diffuse, specular, shininess; k0, k1, k2; spot exponent) on
+    spot_sphere, 8 views at 128x128, float32 and float64."""
+    import equinox as eqx
+
+    import data_synth
+    from fitters._problem import make_problem, residuals
+
+    synthetic = data_synth.make("spot_sphere", views=8, size=(128, 128), shading="vertex")
+    scene = synthetic.scene
+    gbufs = invlight.gbuffers(scene)
+    m, light = scene.material, scene.lights[0]
+    start = np.concatenate(
+        [m.ambient, m.diffuse, m.specular, [m.shininess], light.attenuation, [light.spot_exponent]]
+    )
+
+    def records(x):
+        fields = (x[0:3], x[3:6], x[6:9], x[9])
+        mat = eqx.tree_at(lambda m: (m.ambient, m.diffuse, m.specular, m.shininess), m, fields)
+        li = eqx.tree_at(lambda li: (li.attenuation, li.spot_exponent), light, (x[10:13], x[13]))
+        return mat, [li, *scene.lights[1:]], scene.light_model
+
+    def forward(x, problem):
+        return residuals(*records(x), problem)
+
+    def gauss_newton(x, problem):
+        J, r = jax.jacfwd(lambda y: (forward(y, problem),) * 2, has_aux=True)(x)
+        return J.T @ J, J.T @ r
+
+    rows = []
+    for dtype in (jnp.float32, jnp.float64):
+        problem = make_problem(scene, synthetic.images, gbufs, dtype=dtype)
+        x = jnp.asarray(start, dtype)
+        cells = {
+            "residuals": (jax.jit(forward), (x, problem)),
+            "J^T J, J^T r": (jax.jit(gauss_newton), (x, problem)),
+        }
+        m_res = int(forward(x, problem).shape[0])
+        for what, (median_s, min_s) in interleaved(cells, rounds).items():
+            rows.append(
+                dict(
+                    dtype=np.dtype(dtype).name,
+                    what=what,
+                    residuals=m_res,
+                    median_ms=1e3 * median_s,
+                    min_ms=1e3 * min_s,
+                )
+            )
+    return rows
 
 
 def simple_scene():
@@ -138,7 +262,44 @@ def main():
         f"jax {machine['jax']}, {machine['platform']}, "
         f"load average {' '.join(f'{x:.2f}' for x in machine['load_average'])}"
     )
-    print(f"rows: {GENERAL}")
+    rounds = 7 if args.quick else ROUNDS
+    print(
+        "\nheadline: 10^6 points, one positional spotlight (attenuation, exponent 8, cutoff 40), "
+        f"local viewer, records traced; medians of {rounds} interleaved rounds"
+    )
+    print("| dtype | path | median ms | min ms | M point-lights/s |")
+    print("|---|---|---|---|---|")
+    head_rows = headline(10**6, rounds)
+    for r in head_rows:
+        print(
+            f"| {r['dtype']} | {r['path']} | {r['median_ms']:.2f} | {r['min_ms']:.2f} "
+            f"| {r['mpl_per_s']:.1f} |",
+            flush=True,
+        )
+    for name in ("shade_soa, SoA kernel", "invlight.shade, (N, 3) API"):
+        (got,) = [r for r in head_rows if r["dtype"] == "float32" and r["path"] == name]
+        verdict = "met" if got["mpl_per_s"] >= TARGET else "missed"
+        print(
+            f"target {TARGET:g} M point-lights/s, float32, {name}: {verdict} "
+            f"({got['mpl_per_s']:.1f})"
+        )
+
+    print("\nvertex-mode fit, spot_sphere 8 views 128x128 (14 scalars, one jacfwd pass)")
+    print("| dtype | evaluation | residuals | median ms | min ms |")
+    print("|---|---|---|---|---|")
+    try:
+        fit = fit_rows(rounds)
+    except ImportError as e:  # fitters or data_synth unavailable
+        print(f"(skipped: {e})")
+        fit = []
+    for r in fit:
+        print(
+            f"| {r['dtype']} | {r['what']} | {r['residuals']:,} | {r['median_ms']:.1f} "
+            f"| {r['min_ms']:.1f} |",
+            flush=True,
+        )
+
+    print(f"\nrows: {GENERAL}")
     print("| dtype | points | lights | compile s | median ms | M point-lights/s |")
     print("|---|---|---|---|---|---|")
 
@@ -163,17 +324,16 @@ def main():
     rows.append(row(jnp.float32, 10**6, 1, "specialised", specialised, (P, N)))
     print_row(rows[-1])
 
-    key = ("float32", 10**6, 1, "general")
-    (head,) = [r for r in rows if (r["dtype"], r["points"], r["lights"], r["path"]) == key]
-    verdict = "met" if head["mpl_per_s"] >= TARGET else "missed"
-    print(
-        f"\ntarget {TARGET:g} M point-lights/s (float32, 1e6 points, 1 light, general path): "
-        f"{verdict} ({head['mpl_per_s']:.1f})"
-    )
-
     if args.json:
         with open(args.json, "w") as f:
-            record = dict(machine=machine, general=GENERAL, specialised=SIMPLE, rows=rows)
+            record = dict(
+                machine=machine,
+                general=GENERAL,
+                specialised=SIMPLE,
+                headline=head_rows,
+                fit=fit,
+                rows=rows,
+            )
             json.dump(record, f, indent=2)
 
 

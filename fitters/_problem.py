@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from invlight import Frames, InvlightError, prepare, shade_frames
+from invlight._render import shade_frames_soa
 
 from ._params import records
 
@@ -143,18 +144,20 @@ def residuals(
     loss: str = "linear",
     loss_scale: float = 0.05,
 ):
-    """One flat residual vector over every kept pixel channel of every view."""
+    """One flat residual vector over every kept pixel channel of every view (view by view,
+    pixel by pixel, channel-minor: each view's (K_i, 3) residuals, flattened)."""
+    # Channel by channel over all views at once (the shading's own layout), interleaved
+    # once at the end: per-view pieces cost more than the shading in a Jacobian pass.
+    channels = shade_frames_soa(material, lights, light_model, problem.frames, spot_smoothing)
+    join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
+    obs, cens = join(problem.observed), join(problem.censored)
+    w = join([jnp.broadcast_to(w, (len(o),)) for w, o in zip(problem.weights, problem.observed)])
     out = []
-    for pred, obs, cens, w in zip(
-        predicted(material, lights, light_model, problem, spot_smoothing),
-        problem.observed,
-        problem.censored,
-        problem.weights,
-    ):
-        r = pred - obs
-        r = jnp.where(cens, jnp.minimum(r, 0), r)
-        out.append(w * r.reshape(-1))
-    return _robust(jnp.concatenate(out), loss, loss_scale)
+    for c, pred in enumerate(channels):
+        r = pred - obs[:, c]
+        r = jnp.where(cens[:, c], jnp.minimum(r, 0), r)
+        out.append(w * r)
+    return _robust(jnp.stack(out, axis=1).reshape(-1), loss, loss_scale)
 
 
 class Residuals(eqx.Module):

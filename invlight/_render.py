@@ -28,9 +28,17 @@ import numpy as np
 from ._camera import is_orthographic
 from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
-from ._shade import shade
+from ._shade import _interleave, shade_soa
 
-__all__ = ["Frames", "gbuffers", "light_to_eye", "prepare", "render", "shade_frames"]
+__all__ = [
+    "Frames",
+    "gbuffers",
+    "light_to_eye",
+    "prepare",
+    "render",
+    "shade_frames",
+    "shade_frames_soa",
+]
 
 MODES = ("fragment", "vertex")
 _IDENTITY = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
@@ -39,17 +47,19 @@ _IDENTITY = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
 class Chunk(eqx.Module):
     """Points shaded together, in the frame that `frame` (static, world -> frame) names.
 
-    fragment: the points are the covered pixels.  vertex: they are the vertices the
-    covered triangles use, and each pixel blends the colours of `corners` with `weights`.
+    Structure of arrays: a vector field is a tuple (x, y, z) of (M,) arrays.  fragment: the
+    points are the covered pixels.  vertex: they are the vertices the covered triangles
+    use, and pixel k blends the colours of its corners `corners[j][k]` with the weights
+    `weights[j][k]`, j = 0, 1, 2.
     """
 
-    positions: jax.Array  # (M, 3)
-    normals: jax.Array  # (M, 3)
-    eye: jax.Array | None  # (M, 3) unit vectors to the eye; None: GL's eye-space E
-    orthographic: jax.Array | bool  # (M, 1) per point, or one bool
+    positions: tuple[jax.Array, jax.Array, jax.Array]  # (M,) each
+    normals: tuple[jax.Array, jax.Array, jax.Array]  # (M,) each
+    eye: tuple[jax.Array, jax.Array, jax.Array] | None  # unit vectors to the eye; None: GL's
+    orthographic: jax.Array | bool  # (M,) per point, or one bool
     frame: tuple[tuple[float, ...], ...] = eqx.field(static=True)
-    corners: jax.Array | None = None  # (K, 3) indices into positions
-    weights: jax.Array | None = None  # (K, 3) perspective-correct barycentrics
+    corners: tuple[jax.Array, jax.Array, jax.Array] | None = None  # (K,) indices each
+    weights: tuple[jax.Array, jax.Array, jax.Array] | None = None  # (K,) barycentrics each
 
 
 class Frames(eqx.Module):
@@ -153,27 +163,37 @@ def _chunk(scene, members, mode, dtype) -> Chunk:
     rigid = _is_rigid(scene.views[members[0][0]].view)
     parts = [_points(scene, scene.views[i], gb, mode, k, rigid) for i, gb, k in members]
     ortho = [is_orthographic(scene.views[i].projection) for i, _, _ in members]
-    as_j = lambda x: jnp.asarray(np.concatenate(x), dtype)  # noqa: E731
-    P, n = as_j([p[0] for p in parts]), as_j([p[1] for p in parts])
-    eye = as_j([p[2] for p in parts]) if rigid else None
+
+    def rows(x, kind=dtype):  # (M, 3) parts -> a tuple of three (M,) arrays
+        x = np.concatenate(x)
+        return tuple(jnp.asarray(np.ascontiguousarray(x[:, j]), kind) for j in range(3))
+
+    P, n = rows([p[0] for p in parts]), rows([p[1] for p in parts])
+    eye = rows([p[2] for p in parts]) if rigid else None
     if all(ortho) or not any(ortho):
         orthographic = bool(ortho[0])
     else:
         orthographic = jnp.asarray(
-            np.concatenate([np.full((len(p[0]), 1), o) for p, o in zip(parts, ortho)])
+            np.concatenate([np.full(len(p[0]), o) for p, o in zip(parts, ortho)])
         )
     frame = _IDENTITY if rigid else _static(scene.views[members[0][0]].view)
     if mode == "fragment":
         return Chunk(P, n, eye, orthographic, frame)
     offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
-    corners = np.concatenate([p[3] + o for p, o in zip(parts, offsets)])
-    weights = as_j([p[4] for p in parts])
-    return Chunk(P, n, eye, orthographic, frame, jnp.asarray(corners, jnp.int32), weights)
+    corners = rows([p[3] + o for p, o in zip(parts, offsets)], jnp.int32)
+    weights = rows([p[4] for p in parts])
+    return Chunk(P, n, eye, orthographic, frame, corners, weights)
+
+
+def _take(values, index):
+    # The indices are in range by construction: no clamping.
+    return values.at[index].get(mode="promise_in_bounds")
 
 
 def _shade_chunk(material, lights, light_model, chunk: Chunk, spot_smoothing):
+    """The chunk's pixel colours as three (K,) channels."""
     moved = lights if chunk.frame == _IDENTITY else [light_to_eye(li, chunk.frame) for li in lights]
-    colours = shade(
+    channels = shade_soa(
         chunk.positions,
         chunk.normals,
         material,
@@ -184,8 +204,28 @@ def _shade_chunk(material, lights, light_model, chunk: Chunk, spot_smoothing):
         eye=chunk.eye,
     )
     if chunk.corners is None:
-        return colours
-    return jnp.einsum("kc,kcd->kd", chunk.weights, colours[chunk.corners])
+        return channels
+    # Vertex mode: the vertex colours blended per pixel, three weighted gathers a channel.
+    (i0, i1, i2), (w0, w1, w2) = chunk.corners, chunk.weights
+    return tuple(w0 * _take(c, i0) + w1 * _take(c, i1) + w2 * _take(c, i2) for c in channels)
+
+
+def shade_frames_soa(
+    material: Material,
+    lights: Sequence[Light],
+    light_model: LightModel,
+    frames: Frames,
+    spot_smoothing=None,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Colours of every view's (kept) covered pixels as channels (r, g, b), each (K,) over
+    all views in order (view by view, each view's pixels in its G-buffer's order);
+    `lights` in world space.  `frames.counts` cuts them into views."""
+    colours = [
+        _shade_chunk(material, lights, light_model, c, spot_smoothing) for c in frames.chunks
+    ]
+    if len(colours) == 1:
+        return colours[0]
+    return tuple(jnp.concatenate(c) for c in zip(*colours))
 
 
 def shade_frames(
@@ -196,10 +236,7 @@ def shade_frames(
     spot_smoothing=None,
 ) -> list[jax.Array]:
     """Colours of each view's (kept) covered pixels, (K_i, 3); `lights` in world space."""
-    colours = [
-        _shade_chunk(material, lights, light_model, c, spot_smoothing) for c in frames.chunks
-    ]
-    flat = colours[0] if len(colours) == 1 else jnp.concatenate(colours)
+    flat = _interleave(shade_frames_soa(material, lights, light_model, frames, spot_smoothing))
     return jnp.split(flat, np.cumsum(frames.counts)[:-1].tolist())
 
 

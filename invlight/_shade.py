@@ -10,6 +10,16 @@ uses.  Traced inputs always take the general path.
 Every value and derivative is finite over GL's whole parameter range, ends included:
 divisions, square roots, logs and powers are guarded with the double-`where` pattern, so
 guarded branches never produce NaN and no epsilon shifts any value.
+
+Layout.  Inside, everything is structure-of-arrays: a vector field is a tuple (x, y, z) of
+(N,) arrays (or of scalars, for a light's constant direction), a colour field a tuple
+(r, g, b) of (N,) arrays.  XLA:CPU vectorises along the minor axis, so a minor axis of
+3 would run ~4x slower, and rows stacked inside the graph cost far more; so the geometry of
+each light is computed once per point as a few (N,) factors (att*spot, its diffuse and
+specular shares), and each channel is a sum of those factors times per-light colour
+scalars.  Large inputs are shaded a block of `BLOCK` points at a time (`_blocked`), so
+that the intermediates XLA writes out stay in cache.  `shade_soa` is that kernel; `shade`
+wraps it in GL's (N, 3) contract.
 """
 
 from __future__ import annotations
@@ -19,10 +29,11 @@ from collections.abc import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from ._records import Light, LightModel, Material, is_concrete
 
-__all__ = ["shade"]
+__all__ = ["shade", "shade_soa"]
 
 
 def _is_zero(x) -> bool:
@@ -41,28 +52,59 @@ def _choose(cond, if_true: Callable, if_false: Callable):
     return jax.tree.map(lambda a, b: jnp.where(cond, a, b), if_true(), if_false())
 
 
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def _normalize(v):
-    """(v / |v|, |v|) along the last axis; the zero vector maps to (0, 0).
+    """(v / |v|, |v|) of v = (x, y, z); the zero vector maps to ((0, 0, 0), 0).
 
     The vector is first divided by its largest component, so that no intermediate (|v|^2
     or the |v|^-3 in its derivative) under- or overflows: derivatives stay of their true
     size, ~1/|v|.  Vectors whose largest component is below the smallest normal float have no
     usable direction and count as zero.
     """
+    x, y, z = v
+    dtype = jnp.result_type(x, y, z)
     # |v| and v/|v| are exact for any positive scale m, so m carries no derivative.
-    a = jnp.abs(v)
-    m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(a[..., 0:1], a[..., 1:2]), a[..., 2:3]))
-    nonzero = m > jnp.finfo(v.dtype).tiny
-    u = v / jnp.where(nonzero, m, 1)
-    length = jnp.sqrt(jnp.where(nonzero, _dot(u, u), 1))
-    return jnp.where(nonzero, u / length, 0), jnp.where(nonzero, m * length, 0)
+    m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(jnp.abs(x), jnp.abs(y)), jnp.abs(z)))
+    nonzero = m > jnp.finfo(dtype).tiny
+    inv_m = 1 / jnp.where(nonzero, m, 1)
+    u = (x * inv_m, y * inv_m, z * inv_m)
+    # |u| >= 1 where nonzero (its largest component is +-1): the root is safe there.
+    # sqrt(1 / x), not 1 / sqrt(x): XLA rewrites the latter to rsqrt, which XLA:CPU does
+    # not vectorise (~5x slower).
+    length2 = jnp.where(nonzero, _dot(u, u), 1)
+    inv_length = jnp.sqrt(1 / length2)
+    unit = tuple(jnp.where(nonzero, c * inv_length, 0) for c in u)
+    length = jnp.where(nonzero, m * (length2 * inv_length), 0)
+    return unit, length
 
 
-def _dot(a, b):
-    # Written out: XLA:CPU sends a size-3 `jnp.sum` to a slow reduction kernel that
-    # also splits the fusion; three adds fuse with their neighbours.
-    p = a * b
-    return p[..., 0:1] + p[..., 1:2] + p[..., 2:3]
+def _const(x, dtype):
+    """x in the working precision: NumPy while concrete (so that constant arithmetic on
+    the records is done now, not traced), else a JAX array."""
+    return np.asarray(x, dtype) if is_concrete(x) else jnp.asarray(x, dtype)
+
+
+def _direction(v, dtype):
+    """The unit vector of a light's (x, y, z): in NumPy (float64) when it is concrete."""
+    if all(is_concrete(x) for x in v):
+        u = np.asarray(v, np.float64)
+        return tuple(np.asarray(x, dtype) for x in _normalize_np(u))
+    return _normalize(v)[0]
+
+
+def _normalize_np(u):
+    m = np.max(np.abs(u))
+    if not m > np.finfo(np.float64).tiny:
+        return np.zeros(3)
+    u = u / m
+    return u / np.sqrt(np.dot(u, u))
+
+
+def _zero_tangent(t) -> bool:
+    return isinstance(t, SymbolicZero)
 
 
 @jax.custom_jvp
@@ -74,20 +116,32 @@ def _pow(x, s):
     return jnp.where(positive, jnp.exp(s * jnp.log(safe)), at_zero)
 
 
-@_pow.defjvp
 def _pow_jvp(primals, tangents):
-    # d/dx = s x^(s-1) is unbounded as x -> 0 for s < 1; it is clipped to the largest
-    # finite number instead of overflowing.  At x = 0 the one-sided limits disagree and
-    # the derivative is taken as 0.
+    # One log and one exp serve the value and both derivatives: d/dx = s x^s / x and
+    # d/ds = x^s log x.  d/dx is unbounded as x -> 0 for s < 1; it is clipped to the
+    # largest finite number instead of overflowing.  At x = 0 the one-sided limits disagree
+    # and the derivative is taken as 0.
     x, s = primals
     dx, ds = tangents
-    y = _pow(x, s)
     positive = x > 0
-    log_x = jnp.log(jnp.where(positive, x, 1))
-    big = jnp.finfo(x.dtype).max
-    dy_dx = jnp.where(positive, jnp.minimum(s * jnp.minimum(jnp.exp((s - 1) * log_x), big), big), 0)
-    dy_ds = jnp.where(positive, y * log_x, 0)
-    return y, dy_dx * dx + dy_ds * ds
+    safe = jnp.where(positive, x, 1)
+    log_x = jnp.log(safe)
+    p = jnp.exp(s * log_x)
+    y = jnp.where(positive, p, jnp.where(s == 0, 1, 0).astype(x.dtype))
+    out = None
+    if not _zero_tangent(dx):
+        big = jnp.finfo(x.dtype).max
+        dy_dx = jnp.where(positive, jnp.minimum(s * jnp.minimum(p / safe, big), big), 0)
+        out = dy_dx * dx
+    if not _zero_tangent(ds):
+        term = jnp.where(positive, p * log_x, 0) * ds
+        out = term if out is None else out + term
+    if out is None:
+        out = jnp.zeros_like(y)
+    return y, jnp.broadcast_to(out, y.shape).astype(y.dtype)
+
+
+_pow.defjvp(_pow_jvp, symbolic_zeros=True)
 
 
 def _attenuation(k, d):
@@ -108,7 +162,7 @@ def _spot(cos_angle: Callable, light: Light, dtype, smoothing=None):
     The boundary counts as inside (the spec's >=; Mesa uses >, which differs only on
     the measure-zero boundary itself, e.g. the exact axis of a cone with cutoff 0).
     `smoothing` (degrees, for fitters) replaces the step at the cone's edge by a sigmoid
-    about that wide in angle; 0 or None is GL's exact step.
+    about that wide in angle; 0 or None is GL's exact step.  None for cutoff 180.
     """
     cutoff = light.spot_cutoff
 
@@ -128,63 +182,196 @@ def _spot(cos_angle: Callable, light: Light, dtype, smoothing=None):
         exponent = jnp.asarray(light.spot_exponent, dtype)
         return edge * _pow(jnp.maximum(cos_a, 0), exponent)
 
-    return _choose(cutoff == 180, lambda: jnp.ones((1, 1), dtype), cone)
+    if _equals(cutoff, 180):
+        return None
+    return _choose(cutoff == 180, lambda: jnp.ones((), dtype), cone)
+
+
+def _times(a, b):
+    """a * b where None stands for 1."""
+    if a is None:
+        return b
+    return a if b is None else a * b
 
 
 def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smoothing):
-    """att_i spot_i ( ambient + diffuse + specular ) for one light, shape (N, 3)."""
+    """One light's per-point factors and the colours they scale.
+
+    Returns a list of (factor, colour): `factor` (N,) (or None for 1: the light's
+    att*spot when it is unattenuated and no spotlight), `colour` a (3,) array of the
+    channels it multiplies.  The light's contribution is the sum of factor * colour.
+    """
 
     def c(x):
-        return jnp.asarray(x, dtype)
-
-    def rgb(x):  # a colour as a (1, 3) row, broadcast explicitly against (N, 3)
-        return c(x)[None, :]
+        return _const(x, dtype)
 
     position = c(light.position)
-    xyz, w = position[:3], position[3]
+    xyz, w = (position[0], position[1], position[2]), position[3]
 
     def positional():
         safe_w = jnp.where(w == 0, 1, w)
-        return _normalize((xyz / safe_w)[None, :] - P)
+        inv_w = 1 / safe_w
+        return _normalize(tuple(xyz[i] * inv_w - P[i] for i in range(3)))
 
     def directional():
-        # The same VP everywhere, broadcast so that both branches of a traced `w == 0`
-        # agree in shape; d is unused (att = 1).
-        return jnp.broadcast_to(_normalize(xyz)[0][None, :], P.shape), jnp.zeros_like(P[:, :1])
+        # The same VP everywhere; d is unused (att = 1).  Under a traced `w == 0` the
+        # scalars broadcast against the positional branch's (N,) arrays.
+        return _direction(xyz, dtype), np.zeros((), dtype)
 
     is_directional = light.position[3] == 0
     VP, d = _choose(is_directional, directional, positional)
 
-    scale = jnp.ones((1, 1), dtype)
+    scale = None
     # The seed's rule: unattenuated in orthographic views (`orthographic` may be per point).
     seed_rule = orthographic if model.orthographic_unattenuated else False
     if not (seed_rule is True or _equals(light.attenuation, (1.0, 0.0, 0.0))):
-        scale = _choose(
-            is_directional, lambda: scale, lambda: _attenuation(c(light.attenuation), d)
-        )
+        one = jnp.ones((), dtype)
+        scale = _choose(is_directional, lambda: one, lambda: _attenuation(c(light.attenuation), d))
         if seed_rule is not False:
             scale = jnp.where(seed_rule, 1, scale)
     # The spotlight applies to directional lights too (the spec's VP is their direction;
     # Mesa, the reference, does the same).
-    spot_axis = lambda: _normalize(c(light.spot_direction))[0][None, :]  # noqa: E731
-    scale = scale * _spot(lambda: -_dot(VP, spot_axis()), light, dtype, smoothing)
+    spot_axis = lambda: _direction(tuple(c(light.spot_direction)), dtype)  # noqa: E731
+    scale = _times(scale, _spot(lambda: -_dot(VP, spot_axis()), light, dtype, smoothing))
 
-    out = jnp.zeros_like(P)
+    terms = []
     if not (_is_zero(material.ambient) or _is_zero(light.ambient)):
-        out = out + rgb(material.ambient) * rgb(light.ambient)
-    n_dot_vp = _dot(n, VP)
-    if not (_is_zero(material.diffuse) or _is_zero(light.diffuse)):
-        out = out + jnp.maximum(n_dot_vp, 0) * (rgb(material.diffuse) * rgb(light.diffuse))
-    if not (_is_zero(material.specular) or _is_zero(light.specular)):
-        h, _ = _normalize(VP + E)
-        n_dot_h = jnp.maximum(_dot(n, h), 0)
+        terms.append((scale, c(material.ambient) * c(light.ambient)))
+    has_diffuse = not (_is_zero(material.diffuse) or _is_zero(light.diffuse))
+    has_specular = not (_is_zero(material.specular) or _is_zero(light.specular))
+    if has_diffuse or has_specular:
+        n_dot_vp = _dot(n, VP)
+    if has_diffuse:
+        terms.append(
+            (_times(scale, jnp.maximum(n_dot_vp, 0)), c(material.diffuse) * c(light.diffuse))
+        )
+    if has_specular:
+        lit = n_dot_vp > 0
         if _is_zero(material.shininess):
-            highlight = jnp.ones_like(n_dot_h)
+            highlight = jnp.where(lit, 1, 0).astype(dtype)
         else:
-            highlight = _pow(n_dot_h, c(material.shininess))
-        f = n_dot_vp > 0
-        out = out + jnp.where(f, highlight, 0) * (rgb(material.specular) * rgb(light.specular))
-    return scale * out
+            h, _ = _normalize(tuple(VP[i] + E[i] for i in range(3)))
+            n_dot_h = jnp.maximum(_dot(n, h), 0)
+            highlight = jnp.where(lit, _pow(n_dot_h, c(material.shininess)), 0)
+        terms.append((_times(scale, highlight), c(material.specular) * c(light.specular)))
+    return terms
+
+
+BLOCK = 2048  # points per block of the blocked evaluation (see `shade_soa`)
+
+
+def _blocked(fn, arrays, size: int):
+    """fn(*arrays) for arrays with a leading axis of `size`, a block of `BLOCK` rows at a
+    time when there are more: a loop that slices the inputs and writes the outputs (a
+    tuple of arrays, rows first) in place, so that the intermediates stay in cache (XLA:CPU
+    writes to memory every intermediate that several others use: over 10^6 points that
+    costs more than the arithmetic).  The last block overlaps the one before."""
+    if size <= BLOCK:
+        return fn(*arrays)
+    blocks = -(-size // BLOCK)
+
+    def cut(x, start):
+        return jax.lax.dynamic_slice_in_dim(x, start, BLOCK)
+
+    def body(i, out):
+        start = jnp.minimum(i * BLOCK, size - BLOCK)
+        values = fn(*(cut(x, start) for x in arrays))
+        return tuple(
+            jax.lax.dynamic_update_slice_in_dim(o, v, start, 0) for o, v in zip(out, values)
+        )
+
+    shapes = jax.eval_shape(lambda *xs: fn(*(cut(x, 0) for x in xs)), *arrays)
+    out = tuple(jnp.zeros((size, *s.shape[1:]), s.dtype) for s in shapes)
+    return jax.lax.fori_loop(0, blocks, body, out)
+
+
+def shade_soa(
+    P,
+    n,
+    material: Material,
+    lights: Sequence[Light],
+    light_model: LightModel = LightModel(),
+    *,
+    orthographic=False,
+    spot_smoothing=None,
+    eye=None,
+    dtype=None,
+):
+    """`shade` in structure-of-arrays form: the colour's channels (r, g, b), each (N,).
+
+    `P`, `n` and `eye` (or None) are tuples (x, y, z) of (N,) arrays; `orthographic` a
+    bool or (N,) bools.  The working precision is `dtype`, by default that of `P`'s
+    components.  Everything else is as for `shade`.  More than `BLOCK` points are shaded
+    a block at a time.
+    """
+    if dtype is None:
+        dtype = jnp.result_type(*P)
+        if not jnp.issubdtype(dtype, jnp.floating):
+            dtype = jnp.result_type(float)
+    vectors = [P, n] + ([] if eye is None else [eye])
+    shape = jnp.broadcast_shapes(*(jnp.shape(x) for v in vectors for x in v))
+    if len(shape) != 1:
+        raise ValueError(f"`shade_soa` takes (N,) components; got shape {shape}")
+    arrays = [jnp.broadcast_to(jnp.asarray(x, dtype), shape) for v in vectors for x in v]
+    per_point = not isinstance(orthographic, (bool, np.bool_))
+    if per_point:
+        arrays.append(jnp.broadcast_to(jnp.asarray(orthographic), shape))
+
+    def block(*xs):
+        P, n = xs[0:3], xs[3:6]
+        E = None if eye is None else xs[6:9]
+        return _shade_points(
+            P,
+            n,
+            E,
+            xs[-1] if per_point else orthographic,
+            material,
+            lights,
+            light_model,
+            dtype,
+            spot_smoothing,
+            xs[0].shape,
+        )
+
+    return _blocked(block, arrays, shape[0])
+
+
+def _shade_points(
+    P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing, shape
+):
+    """The channels (r, g, b), each of `shape`, of the points P, normals n and eye vectors
+    E (or None: GL's), all tuples of arrays."""
+
+    def c(x):
+        return _const(x, dtype)
+
+    constant = np.zeros(3, dtype)
+    if not _is_zero(material.emission):
+        constant = constant + c(material.emission)
+    if not (_is_zero(material.ambient) or _is_zero(light_model.ambient)):
+        constant = constant + c(material.ambient) * c(light_model.ambient)
+    if E is None:
+        if light_model.local_viewer:
+            E = _normalize(tuple(-x for x in P))[0]
+        else:
+            E = (jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.ones((), dtype))
+    terms = []
+    for light in lights:
+        terms += _light(P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing)
+    # Unscaled terms (a light's ambient with att = spot = 1) are constants too.
+    for factor, colour in terms:
+        if factor is None:
+            constant = constant + colour
+    scaled = [(f, col) for f, col in terms if f is not None]
+    channels = []
+    for k in range(3):
+        value = constant[k]
+        for factor, colour in scaled:
+            value = value + factor * colour[k]
+        if light_model.clamp:
+            value = jnp.minimum(jnp.maximum(value, 0), 1)
+        channels.append(jnp.broadcast_to(value, shape))
+    return tuple(channels)
 
 
 def shade(
@@ -222,25 +409,24 @@ def shade(
         raise ValueError(f"`positions` must have shape (n, 3); got {P.shape}")
     if n.shape != P.shape:
         raise ValueError(f"`normals` must have the shape of `positions` {P.shape}; got {n.shape}")
+    if not isinstance(orthographic, (bool, np.bool_)):
+        orthographic = jnp.reshape(jnp.asarray(orthographic), (-1,))
+    columns = lambda a: (a[:, 0], a[:, 1], a[:, 2])  # noqa: E731
+    channels = shade_soa(
+        columns(P),
+        columns(n),
+        material,
+        lights,
+        light_model,
+        orthographic=orthographic,
+        spot_smoothing=spot_smoothing,
+        eye=None if eye is None else columns(jnp.asarray(eye).astype(dtype)),
+        dtype=dtype,
+    )
+    return _interleave(channels)
 
-    colour = jnp.zeros_like(P)
-    if not _is_zero(material.emission):
-        colour = colour + jnp.asarray(material.emission, dtype)[None, :]
-    if not (_is_zero(material.ambient) or _is_zero(light_model.ambient)):
-        scene_ambient = jnp.asarray(material.ambient, dtype) * jnp.asarray(
-            light_model.ambient, dtype
-        )
-        colour = colour + scene_ambient[None, :]
-    if eye is not None:
-        E = jnp.asarray(eye).astype(dtype)
-    elif light_model.local_viewer:
-        E = _normalize(-P)[0]
-    else:
-        E = jnp.asarray([[0.0, 0.0, 1.0]], dtype)
-    for light in lights:
-        colour = colour + _light(
-            P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing
-        )
-    if light_model.clamp:
-        colour = jnp.clip(colour, 0, 1)
-    return colour
+
+def _interleave(channels):
+    """(N, 3) from three (N,) channels.  The barrier keeps XLA from fusing the lighting
+    into the interleaving copy, where it would run once per output element, unvectorised."""
+    return jnp.stack(jax.lax.optimization_barrier(tuple(channels))).T
