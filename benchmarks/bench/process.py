@@ -87,6 +87,10 @@ def process_rows(folder: Path, views: int, size: int, emit, *, seed=0, timeout_s
         "invlight-fit": lambda out: [invlight_command(), "fit", where, "--out", str(out)],
         "scipy-script": lambda out: [sys.executable, str(SCRIPT), where, "--out", str(out)],
     }
+    shown = {  # the commands as the table shows them
+        "invlight-fit": "invlight fit SET --out ",
+        "scipy-script": "python benchmarks/scipy_fit.py SET --out ",
+    }
     found: dict = {}
     for run in RUNS:
         for method, command in commands.items():
@@ -96,7 +100,7 @@ def process_rows(folder: Path, views: int, size: int, emit, *, seed=0, timeout_s
                 sweep="process", method=method, peer=method != "invlight-fit",
                 library="scipy" if method != "invlight-fit" else "invlight",
                 default=method == "invlight-fit", solver="lm" if method == "invlight-fit" else
-                "trf", dtype="float64", subsample=1.0, run=run, command=" ".join(command(out)),
+                "trf", dtype="float64", subsample=1.0, run=run, command=shown[method] + out.name,
                 **case.describe,
             )  # fmt: skip
             p = _timed_process(command(out), env, timeout_s)
