@@ -14,6 +14,13 @@ GL lights in eye space.  The equation is invariant under rotations and translati
 views whose matrix is rigid (look-at cameras) are shaded together in world space, with
 each point's own vector to the eye: one evaluation (and one compiled graph) for all of
 them.  A view with any other matrix (a scale, a shear) is shaded in its own eye space.
+
+Layout: structure of arrays throughout (see `_shade`): each chunk keeps its points,
+normals and eye vectors as (x, y, z) tuples of (M,) arrays, vertex mode's corners and
+weights as three (K,) arrays each, and `shade_frames_soa` returns the pixels' channels as
+three flat (K,) arrays over all views.  In vertex mode the equation (and, in a fit, its
+tangents) is evaluated at the vertices only, and each pixel channel is
+w0 c[i0] + w1 c[i1] + w2 c[i2]: three weighted gathers.
 """
 
 from __future__ import annotations

@@ -260,28 +260,31 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
 BLOCK = 2048  # points per block of the blocked evaluation (see `shade_soa`)
 
 
-def _blocked(fn, arrays, size: int):
-    """fn(*arrays) for arrays with a leading axis of `size`, a block of `BLOCK` rows at a
-    time when there are more: a loop that slices the inputs and writes the outputs (a
-    tuple of arrays, rows first) in place, so that the intermediates stay in cache (XLA:CPU
-    writes to memory every intermediate that several others use: over 10^6 points that
-    costs more than the arithmetic).  The last block overlaps the one before."""
+def _blocked(fn, arrays, size: int, width: int = 1):
+    """fn(*arrays) for arrays with a leading axis of `size` * `width` (`width` entries per
+    point), a block of `BLOCK` points at a time when there are more: a loop that slices the
+    inputs and writes the outputs (a tuple of arrays, points first) in place, so that the
+    intermediates stay in cache (XLA:CPU writes to memory every intermediate that several
+    others use: over 10^6 points that costs more than the arithmetic).  The last block
+    overlaps the one before."""
     if size <= BLOCK:
         return fn(*arrays)
     blocks = -(-size // BLOCK)
 
     def cut(x, start):
-        return jax.lax.dynamic_slice_in_dim(x, start, BLOCK)
+        w = len(x) // size
+        return jax.lax.dynamic_slice_in_dim(x, start * w, BLOCK * w)
 
     def body(i, out):
         start = jnp.minimum(i * BLOCK, size - BLOCK)
         values = fn(*(cut(x, start) for x in arrays))
         return tuple(
-            jax.lax.dynamic_update_slice_in_dim(o, v, start, 0) for o, v in zip(out, values)
+            jax.lax.dynamic_update_slice_in_dim(o, v, start * (len(v) // BLOCK), 0)
+            for o, v in zip(out, values)
         )
 
     shapes = jax.eval_shape(lambda *xs: fn(*(cut(x, 0) for x in xs)), *arrays)
-    out = tuple(jnp.zeros((size, *s.shape[1:]), s.dtype) for s in shapes)
+    out = tuple(jnp.zeros((size * (s.shape[0] // BLOCK), *s.shape[1:]), s.dtype) for s in shapes)
     return jax.lax.fori_loop(0, blocks, body, out)
 
 
@@ -341,6 +344,38 @@ def _shade_points(
 ):
     """The channels (r, g, b), each of `shape`, of the points P, normals n and eye vectors
     E (or None: GL's), all tuples of arrays."""
+    constant, scaled = _terms(
+        P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing
+    )
+    channels = []
+    for k in range(3):
+        value = constant[k]
+        for factor, colour in scaled:
+            value = value + factor * colour[k]
+        if light_model.clamp:
+            value = jnp.minimum(jnp.maximum(value, 0), 1)
+        channels.append(jnp.broadcast_to(value, shape))
+    return tuple(channels)
+
+
+def _shade_rows(P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing):
+    """`_shade_points` as one (N, 3) array, built by broadcasting each per-point factor
+    against its colour row (no rows stacked: for scenes whose per-point work is cheap, XLA
+    fuses all of it into one pass that writes the (N, 3) result)."""
+    constant, scaled = _terms(
+        P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing
+    )
+    value = jnp.reshape(constant, (1, 3))
+    for factor, colour in scaled:
+        value = value + jnp.reshape(factor, (-1, 1)) * jnp.reshape(colour, (1, 3))
+    if light_model.clamp:
+        value = jnp.minimum(jnp.maximum(value, 0), 1)
+    return jnp.broadcast_to(value, (jnp.shape(P[0])[0], 3))
+
+
+def _terms(P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing):
+    """(constant (3,), [(factor, colour (3,)), ...]): the colour is constant + the sum of
+    factor * colour, each factor per point."""
 
     def c(x):
         return _const(x, dtype)
@@ -362,16 +397,20 @@ def _shade_points(
     for factor, colour in terms:
         if factor is None:
             constant = constant + colour
-    scaled = [(f, col) for f, col in terms if f is not None]
-    channels = []
-    for k in range(3):
-        value = constant[k]
-        for factor, colour in scaled:
-            value = value + factor * colour[k]
-        if light_model.clamp:
-            value = jnp.minimum(jnp.maximum(value, 0), 1)
-        channels.append(jnp.broadcast_to(value, shape))
-    return tuple(channels)
+    return constant, [(f, col) for f, col in terms if f is not None]
+
+
+def _cheap(lights, light_model, eye) -> bool:
+    """Whether no per-point intermediate needs a root, log or exp that several others use:
+    every light concretely directional and the eye direction constant.  Then XLA fuses the
+    whole equation into one pass, and blocking would only add copies."""
+    return (
+        eye is None
+        and not light_model.local_viewer
+        and all(
+            is_concrete(li.position) and float(np.asarray(li.position)[3]) == 0 for li in lights
+        )
+    )
 
 
 def shade(
@@ -412,6 +451,19 @@ def shade(
     if not isinstance(orthographic, (bool, np.bool_)):
         orthographic = jnp.reshape(jnp.asarray(orthographic), (-1,))
     columns = lambda a: (a[:, 0], a[:, 1], a[:, 2])  # noqa: E731
+    E = None if eye is None else columns(jnp.asarray(eye).astype(dtype))
+    if _cheap(lights, light_model, eye):
+        return _shade_rows(
+            columns(P),
+            columns(n),
+            E,
+            orthographic,
+            material,
+            lights,
+            light_model,
+            dtype,
+            spot_smoothing,
+        )
     channels = shade_soa(
         columns(P),
         columns(n),
@@ -420,7 +472,7 @@ def shade(
         light_model,
         orthographic=orthographic,
         spot_smoothing=spot_smoothing,
-        eye=None if eye is None else columns(jnp.asarray(eye).astype(dtype)),
+        eye=E,
         dtype=dtype,
     )
     return _interleave(channels)
