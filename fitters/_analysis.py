@@ -137,12 +137,12 @@ def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
 
 @eqx.filter_jit
 def value_gram(residuals, values, problem, smoothing):
-    """(JᵀJ and Jᵀr at spot edge `smoothing`, the residuals on GL's exact edge) of
-    `residuals` (a Residuals) at `values`."""
-    _, G, g = gram(
+    """(JᵀJ, Jᵀr, r) of `residuals` (a Residuals) at `values`, with the spot's edge
+    smoothed by `smoothing` (degrees; 0 is GL's exact edge)."""
+    r, G, g = gram(
         lambda v: residuals(v, problem, smoothing), values, jacobian_blocks(residuals.params)
     )
-    return G, g, residuals(values, problem, jnp.zeros_like(smoothing))
+    return G, g, r
 
 
 @eqx.filter_jit
@@ -203,7 +203,8 @@ def analyse(residuals, values, problem, active, smoothing, resolution, names) ->
     if cut:
         # Everything but the cutoffs on GL's exact edge: the smoothed edge's tails light
         # pixels that no light reaches, and would make a colour seen nowhere look measured.
-        G_exact = np.array(value_gram(residuals, v, problem, jnp.asarray(0.0))[0])
+        G_exact, _, r = value_gram(residuals, v, problem, jnp.asarray(0.0))
+        G_exact, r = np.array(G_exact), np.asarray(r)
         G_exact[cut, :], G_exact[:, cut] = G[cut, :], G[:, cut]
         G = G_exact
     active = list(active)

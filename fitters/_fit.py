@@ -20,7 +20,7 @@ from ._params import Parameter, all_groups, free_parameters, with_values
 from ._problem import LOSSES, Residuals, make_problem
 from ._quality import Assessment, assess_problem
 from ._result import FitResult, Progress, Stats, Status
-from ._solve import SPOT_SCHEDULE, Settings, plan, solve, values_of
+from ._solve import SPOT_SCHEDULE, Settings, Space, plan, solve
 from ._solvers import SOLVERS
 from ._start import start
 
@@ -96,18 +96,24 @@ def fit(
         begin = start(scene, params, residuals, first)
         if not begin.active:
             raise InvlightError("free: the images determine none of the free parameters")
-        sub = [params[i] for i in begin.active]
-        report = _reporter(callback, t0)
+        linear = settings.loss == "linear"  # (then the solve's residuals are the analysis')
+        space = Space(
+            residuals
+            if linear
+            else Residuals(scene, tuple(params), settings.loss, settings.loss_scale),
+            np.array([p.get(scene) for p in params]),
+            begin.active,
+        )
         solution = solve(
             settings,
-            plan(settings, scene, sub),
+            space,
+            plan(settings, space),
             begin.u[list(begin.active)],
             begin.d,
             [problem(f, settings.jdtype) for f in settings.levels],
-            report,
+            _reporter(callback, t0),
         )
-        values = np.array([p.get(scene) for p in params])
-        values[list(begin.active)] = values_of(sub, solution.u)
+        values = space.values_at(solution.u)
         resolution = np.zeros(len(params))
         resolution[list(begin.active)] = solution.resolution
         analysis = analyse(

@@ -2,8 +2,14 @@
 
 The solver works in z, where each active scalar's unconstrained value is u = u0 + d z and
 d (from the start) gives every column of the starting Jacobian unit norm: the solver sees
-parameters of one size.  It runs as a Python loop of jitted optimistix steps, so that it
-reports progress and stops cleanly on Ctrl-C with the best point so far.
+parameters of one size.  It runs as a Python loop of compiled steps, so that it reports
+progress and stops cleanly on Ctrl-C with the best point so far.
+
+The least-squares solvers (`HessianForm`) get each trial point's Gauss-Newton products
+from `value_gram`, the one compiled function of the residuals' Jacobian in the
+parameters' own values that the start and the analysis use too; the chain rule to z
+(dv/du d, a diagonal) is applied on the host.  The minimisers (BFGS, Adam) run as
+optimistix steps of the cost in z.
 
 Stages: with no free spot cutoff, one solve per pixel level (coarse to fine).  A free
 cutoff, whose derivative is zero almost everywhere, is fitted by annealing: the cone's
@@ -26,12 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._params import Parameter, jacobian_blocks, records
-from ._problem import residuals
+from ._analysis import value_gram
+from ._params import Parameter, records
+from ._problem import Residuals, residuals
 from ._result import Status
-from ._solvers import MINIMISERS, HessianForm, make_solver
+from ._solvers import HessianForm, make_solver
 
-__all__ = ["SPOT_SCHEDULE", "Settings", "Solution", "solve"]
+__all__ = ["SPOT_SCHEDULE", "Settings", "Solution", "Space", "plan", "solve"]
 
 SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
 ANNEAL_STEPS = 25  # at most, per annealing stage
@@ -60,59 +67,43 @@ class Settings:
         return jnp.float64 if self.dtype == "float64" else jnp.float32
 
 
-class Objective(eqx.Module):
-    """z -> residuals (or half their squared norm, for minimisers)."""
+@dataclasses.dataclass(frozen=True)
+class Space:
+    """The free scalars and which of them the solver moves.
 
-    scene: object = eqx.field(static=True)
-    params: tuple[Parameter, ...] = eqx.field(static=True)
-    loss: str = eqx.field(static=True)
-    loss_scale: float = eqx.field(static=True)
-    spot: bool = eqx.field(static=True)  # whether to pass the annealed spot smoothing
-    scalar: bool = eqx.field(static=True)
-    # Which entries of u the solver moves; the others stay at u0, which is an argument, so
-    # held values (a searched cutoff) change without recompiling.
-    moving: tuple[int, ...] = eqx.field(static=True)
+    `params` are every free scalar, `values` their values (the held ones keep theirs);
+    the solver's unknowns are the unconstrained values u of `params[active]`."""
+
+    residuals: Residuals  # of every free scalar's value, with the fit's loss
+    values: np.ndarray
+    active: tuple[int, ...]
 
     @property
-    def blocks(self):
-        """The blocks `HessianForm` differentiates z by (indices into z)."""
-        return tuple(
-            tuple(j for j, k in enumerate(self.moving) if k in block)
-            for block in jacobian_blocks(self.params)
-            if any(k in block for k in self.moving)
-        )
+    def params(self) -> tuple[Parameter, ...]:
+        return self.residuals.params
 
-    def values(self, z, u0, d):
-        """The parameters' values, one scalar each, from z (an array or a sequence)."""
-        u = [u0[k] for k in range(len(self.params))]
-        for j, k in enumerate(self.moving):
-            u[k] = u[k] + d[j] * z[j]
-        return [p.to_value(u[k]) for k, p in enumerate(self.params)]
+    @property
+    def sub(self) -> tuple[Parameter, ...]:
+        return tuple(self.params[i] for i in self.active)
 
-    def residuals(self, z, args):
-        problem, u0, d, smoothing = args
-        m, ls, lm = records(self.scene, list(self.params), self.values(z, u0, d))
-        return residuals(
-            m,
-            ls,
-            lm,
-            problem,
-            spot_smoothing=smoothing if self.spot else None,
-            loss=self.loss,
-            loss_scale=self.loss_scale,
-        )
+    def values_at(self, u) -> np.ndarray:
+        """Every free scalar's value with the active ones at unconstrained u."""
+        v = np.array(self.values, np.float64)
+        v[list(self.active)] = values_of(self.sub, u)
+        return v
 
-    def __call__(self, z, args):
-        r = self.residuals(z, args)
-        return (0.5 * jnp.sum(r * r) if self.scalar else r), None
+    def dvalue_du(self, u) -> np.ndarray:
+        return np.array([p.dvalue_du(u[k]) for k, p in enumerate(self.sub)])
 
 
 @dataclasses.dataclass(frozen=True)
 class Run:
-    """A stage: the solver run from the current point, moving `objective.moving`."""
+    """A stage: the solver run from the current point, moving the active scalars
+    `moving` (indices into `Space.active`)."""
 
     solver: object
-    objective: Objective
+    moving: tuple[int, ...]
+    smoothed: bool  # whether the cone's edge is smoothed (by `width`)
     width: float  # the cone edge's smoothing, degrees (0: GL's exact edge)
     name: str
     level: int  # which pixel level's problem
@@ -121,9 +112,8 @@ class Run:
 
 @dataclasses.dataclass(frozen=True)
 class Search:
-    """A stage: the grid search of cutoff k on GL's exact edge, the rest held."""
+    """A stage: the grid search of active scalar k (a cutoff) on GL's exact edge."""
 
-    objective: Objective
     k: int
 
 
@@ -135,7 +125,7 @@ class Solution:
     costs: tuple[float, ...]  # after each step
     step_seconds: tuple[float, ...]
     seconds: float  # in the solver's steps
-    resolution: np.ndarray  # per active scalar: a searched cutoff's plateau width, else 0
+    resolution: np.ndarray | None  # per active scalar: a searched cutoff's plateau width
 
     @property
     def steps(self) -> int:
@@ -147,40 +137,31 @@ def values_of(params, u) -> np.ndarray:
     return np.array([float(p.to_value(u[k])) for k, p in enumerate(params)])
 
 
-def plan(settings: Settings, scene, params) -> list[Run | Search]:
+def plan(settings: Settings, space: Space) -> list[Run | Search]:
     """The stages that take the start to the fitted point, in order."""
-    everything = tuple(range(len(params)))
-
-    def objective(smoothed: bool, moving) -> Objective:
-        scalar = settings.solver in MINIMISERS
-        return Objective(
-            scene, tuple(params), settings.loss, settings.loss_scale, smoothed, scalar, moving
-        )
-
+    everything = tuple(range(len(space.active)))
     solver = make_solver(settings.solver, settings.rtol, settings.atol, settings.learning_rate)
-    cutoffs = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
+    cutoffs = [k for k, p in enumerate(space.sub) if p.field == "spot_cutoff"]
     if not cutoffs:
         many = len(settings.levels) > 1
         return [
-            Run(solver, objective(False, everything), 0.0, f"{f:.4g} of the pixels" * many, i)
+            Run(solver, everything, False, 0.0, f"{f:.4g} of the pixels" * many, i)
             for i, f in enumerate(settings.levels)
         ]
     coarse = make_solver(settings.solver, *ANNEAL_TOLERANCES, settings.learning_rate)
-    smooth = objective(True, everything)
     stages: list[Run | Search] = [
-        Run(coarse, smooth, width, f"edge {width:g} deg", 0, ANNEAL_STEPS)
+        Run(coarse, everything, True, width, f"edge {width:g} deg", 0, ANNEAL_STEPS)
         for width in SPOT_SCHEDULE[:-1]
     ]
     rest = tuple(k for k in everything if k not in cutoffs)
-    exact = objective(True, rest)
     for _ in range(CUTOFF_ROUNDS):
-        stages += [Search(exact, k) for k in cutoffs]
+        stages += [Search(k) for k in cutoffs]
         if rest:
-            stages.append(Run(solver, exact, 0.0, "exact edge", len(settings.levels) - 1))
+            stages.append(Run(solver, rest, True, 0.0, "exact edge", len(settings.levels) - 1))
     return stages
 
 
-def solve(settings: Settings, stages, u, d, problems, report) -> Solution:
+def solve(settings: Settings, space: Space, stages, u, d, problems, report) -> Solution:
     """Run `stages` from unconstrained u (the active scalars) with scales d, on
     `problems` (one per pixel level).  `report(stage, step, cost, size)` after each step
     (step counted over all stages)."""
@@ -192,14 +173,16 @@ def solve(settings: Settings, stages, u, d, problems, report) -> Solution:
         if isinstance(stage, Search):
             try:
                 u[stage.k], resolution[stage.k] = search_cutoff(
-                    stage.objective, stage.k, u, d, problems[-1], settings.jdtype
+                    space, stage.k, u, problems[-1], settings.jdtype
                 )
             except KeyboardInterrupt:
                 status = Status.interrupted
                 break
             continue
         limit = int(min(stage.limit, settings.max_steps - len(costs)))
-        run = run_stage(settings, stage, u, d, problems[stage.level], limit, report, len(costs))
+        run = run_stage(
+            settings, space, stage, u, d, problems[stage.level], limit, report, len(costs)
+        )
         u, status, result = run.u, run.status, run.result
         costs += run.costs
         times += run.step_seconds
@@ -209,11 +192,12 @@ def solve(settings: Settings, stages, u, d, problems, report) -> Solution:
     return Solution(u, status, result, tuple(costs), tuple(times), seconds, resolution)
 
 
-def run_stage(settings: Settings, stage: Run, u, d, problem, limit, report, before=0):
-    """One solver run from u: a Solution of this stage alone (resolution unused)."""
-    objective, moving = stage.objective, list(stage.objective.moving)
-    cast = lambda x: jnp.asarray(x, settings.jdtype)  # noqa: E731
-    args = (problem, cast(u), cast(d[moving]), cast(stage.width))
+def run_stage(
+    settings: Settings, space: Space, stage: Run, u, d, problem, limit, report, before=0
+) -> Solution:
+    """One solver run from u: a Solution of this stage alone (no resolution)."""
+    moving = list(stage.moving)
+    steps = _least_squares_steps if isinstance(stage.solver, HessianForm) else _minimiser_steps
     costs, times = [], []
     status, result = Status.max_steps, optx.RESULTS.successful
     at = u  # where the stage is now
@@ -228,15 +212,15 @@ def run_stage(settings: Settings, stage: Run, u, d, problem, limit, report, befo
     lowest, since = math.inf, 0
     t0 = time.perf_counter()
     try:
-        for z, cost, size, done, result, seconds in _steps(
-            stage.solver, objective, cast(np.zeros(len(moving))), args, limit
+        for z, cost, size, done, result, seconds in steps(
+            settings, space, stage, u, d, problem, limit
         ):
             costs.append(cost)
             times.append(seconds)
             at = _moved(u, moving, d, z)
             settled = False
             if cost < best_cost:
-                values = values_of(objective.params, at)
+                values = values_of(space.sub, at)
                 if best_values is not None:
                     change = np.abs(values - best_values)
                     tol = SETTLED * settings.rtol * np.maximum(np.abs(best_values), 1e-3)
@@ -267,6 +251,99 @@ def _moved(u, moving, d, z) -> np.ndarray:
     return out
 
 
+# --- the least-squares solvers: products from value_gram, steps from HessianForm ----------
+
+
+@eqx.filter_jit
+def _init(solver: HessianForm, y):
+    return _cast_floats(solver.init(y), y.dtype)
+
+
+@eqx.filter_jit
+def _advance(solver: HessianForm, state, f, grad, hessian):
+    return _cast_floats(solver.advance(state, f, grad, hessian), state.y.dtype)
+
+
+def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limit):
+    """Up to `limit` steps of a HessianForm solver from z = 0, yielding after each (z, the
+    accepted point's cost, the largest change of z, done, optimistix's result, seconds)."""
+    moving = list(stage.moving)
+    dtype = settings.jdtype
+    smoothing = jnp.asarray(stage.width if stage.smoothed else 0.0, dtype)
+    state = _init(stage.solver, jnp.zeros(len(moving), dtype))
+    z = np.zeros(len(moving))
+    for _ in range(limit):
+        t0 = time.perf_counter()
+        z_eval = np.asarray(state.y_eval, np.float64)
+        at = _moved(u, moving, d, z_eval)
+        values = jnp.asarray(space.values_at(at), dtype)
+        G, g, r = value_gram(space.residuals, values, problem, smoothing)
+        # To z: v = v(u), u = u0 + d z, so J_z = J_v diag(dv/du d) over the moving scalars.
+        scale = (space.dvalue_du(at) * d)[moving]
+        rows = np.asarray(space.active)[moving]
+        r = np.asarray(r, np.float64)
+        grad = scale * np.asarray(g, np.float64)[rows]
+        hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
+        cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        state = _advance(stage.solver, state, cast(0.5 * (r @ r)), cast(grad), cast(hessian))
+        cost = float(state.f_info.f)  # (waits for the step)
+        done, result = bool(state.terminate), state.result
+        seconds = time.perf_counter() - t0
+        z_new = np.asarray(state.y, np.float64)
+        size = float(np.max(np.abs(z_new - z))) if len(z) else 0.0
+        z = z_new
+        yield z, cost, size, done, result, seconds
+
+
+# --- the minimisers (BFGS, Adam): optimistix steps of the cost in z -----------------------
+
+
+class Objective(eqx.Module):
+    """z -> half the sum of squared residuals, for the minimisers."""
+
+    scene: object = eqx.field(static=True)
+    params: tuple[Parameter, ...] = eqx.field(static=True)  # the active scalars
+    loss: str = eqx.field(static=True)
+    loss_scale: float = eqx.field(static=True)
+    spot: bool = eqx.field(static=True)  # whether to pass the annealed spot smoothing
+    # Which entries of u the solver moves; the others stay at u0, which is an argument, so
+    # held values (a searched cutoff) change without recompiling.
+    moving: tuple[int, ...] = eqx.field(static=True)
+
+    def values(self, z, u0, d):
+        """The parameters' values, one scalar each, from z (an array or a sequence)."""
+        u = [u0[k] for k in range(len(self.params))]
+        for j, k in enumerate(self.moving):
+            u[k] = u[k] + d[j] * z[j]
+        return [p.to_value(u[k]) for k, p in enumerate(self.params)]
+
+    def __call__(self, z, args):
+        problem, u0, d, smoothing = args
+        m, ls, lm = records(self.scene, list(self.params), self.values(z, u0, d))
+        r = residuals(
+            m,
+            ls,
+            lm,
+            problem,
+            spot_smoothing=smoothing if self.spot else None,
+            loss=self.loss,
+            loss_scale=self.loss_scale,
+        )
+        return 0.5 * jnp.sum(r * r), None
+
+
+def _minimiser_steps(settings, space: Space, stage: Run, u, d, problem, limit):
+    """As `_least_squares_steps`, for an optimistix minimiser of the cost in z."""
+    res = space.residuals  # (the held scalars keep their scene values: constants here)
+    objective = Objective(
+        res.scene, space.sub, res.loss, res.loss_scale, stage.smoothed, stage.moving
+    )
+    cast = lambda x: jnp.asarray(x, settings.jdtype)  # noqa: E731
+    moving = list(stage.moving)
+    args = (problem, cast(u), cast(d[moving]), cast(stage.width))
+    yield from _optimistix_steps(stage.solver, objective, cast(np.zeros(len(moving))), args, limit)
+
+
 def _cast_floats(tree, dtype):
     def cast(x):
         if eqx.is_inexact_array(x) and x.dtype != dtype:
@@ -276,34 +353,24 @@ def _cast_floats(tree, dtype):
     return jax.tree_util.tree_map(cast, tree)
 
 
-def _cost(state):
-    info = getattr(state, "f_info", None)
-    if info is not None and hasattr(info, "residual"):
-        return 0.5 * jnp.sum(info.residual**2)
-    if info is not None and hasattr(info, "f"):
-        return info.f
-    return state.f
-
-
 @eqx.filter_jit
 def _step(solver, objective, z, state, args):
-    """One solver step; compiled once per (solver, objective, shapes), reused by every
-    stage and every call."""
+    """One minimiser step; compiled once per (solver, objective, shapes)."""
     options, tags = {}, frozenset()
     z, state, _ = solver.step(objective, z, args, options, state, tags)
     state = _cast_floats(state, z.dtype)
     done, result = solver.terminate(objective, z, args, options, state, tags)
-    return z, state, done, result, _cost(state)
+    return z, state, done, result, state.f_info.f if hasattr(state, "f_info") else state.f
 
 
-# By solver, objective and shapes: the residuals' shape (whose tracing costs ~0.1 s) and
-# the static parts of the solver's state.  Bounded: the oldest entries go first.
+# By solver, objective and shapes: the cost's shape and the static parts of the
+# minimiser's state.  Bounded: the oldest entries go first.
 _STATIC: collections.OrderedDict = collections.OrderedDict()
 _STATIC_SIZE = 64
 
 
-def _init(solver, objective, z0, args):
-    """The solver's first state.  A new state carries a new linearisation jaxpr, which
+def _optimistix_init(solver, objective, z0, args):
+    """The minimiser's first state.  A new state carries a new linearisation jaxpr, which
     jit compares by identity: the first one's static parts are reused, so that later
     stages and fits hit the compiled step."""
     options, tags = {}, frozenset()
@@ -314,16 +381,12 @@ def _init(solver, objective, z0, args):
         treedef,
         tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
     )
-    try:
-        hash(key)
-    except TypeError:  # a solver holding unhashable fields (GaussNewton's learning rate)
-        key = (id(solver),) + key[1:]
     f_struct, static = _STATIC.get(key, (None, None))
     if f_struct is None:
         f_struct = jax.eval_shape(lambda: objective(z0, args)[0])
     state = solver.init(objective, z0, args, options, f_struct, None, tags)
-    # optimistix makes some scalars of its state (the trust region's step size) in the
-    # default float type; with x64 on they would turn a float32 solve into a mixed one.
+    # optimistix makes some scalars of its state in the default float type; with x64 on
+    # they would turn a float32 solve into a mixed one.
     state = _cast_floats(state, z0.dtype)
     if static is None:
         static = eqx.filter(state, eqx.is_array, inverse=True)
@@ -334,10 +397,8 @@ def _init(solver, objective, z0, args):
     return eqx.combine(eqx.filter(state, eqx.is_array), static)
 
 
-def _steps(solver, objective, z0, args, limit):
-    """Up to `limit` solver steps from z0, yielding after each (z, cost, the largest
-    change of z, done, optimistix's result, seconds)."""
-    state = _init(solver, objective, z0, args)
+def _optimistix_steps(solver, objective, z0, args, limit):
+    state = _optimistix_init(solver, objective, z0, args)
     # optax's Adam raises a float to its int32 step count, which strict promotion refuses.
     if isinstance(solver, optx.OptaxMinimiser):
         promotion = jax.numpy_dtype_promotion("standard")
@@ -355,35 +416,37 @@ def _steps(solver, objective, z0, args, limit):
         yield z, cost, size, bool(done), result, seconds
 
 
-@eqx.filter_jit
-def _costs(objective, u_rows, args):
-    """The exact cost at each row of u (one forward evaluation each, in sequence)."""
-    problem, d, smoothing = args
+# --- the cutoff's search ------------------------------------------------------------------
 
-    def one(u):
-        r = objective.residuals(jnp.zeros_like(d), (problem, u, d, smoothing))
+
+@eqx.filter_jit
+def _costs(residuals, value_rows, problem):
+    """The exact cost at each row of values (one forward evaluation each, in sequence)."""
+
+    def one(v):
+        r = residuals(v, problem, None)
         return jnp.sum(r * r)
 
-    return jax.lax.map(one, u_rows)
+    return jax.lax.map(one, value_rows)
 
 
-def search_cutoff(objective, k, u, d, problem, dtype, span=0.5, n=41, rounds=4):
-    """The cutoff k minimising the exact (step-edged) cost, by a nested grid search, as
-    (its unconstrained value, the width of the plateau it sits in, in degrees).
+def search_cutoff(space: Space, k, u, problem, dtype, span=0.5, n=41, rounds=4):
+    """The cutoff (active scalar k) minimising the exact (step-edged) cost, by a nested
+    grid search, as (its unconstrained value, the width of the plateau it sits in, in
+    degrees).
 
     The cost is piecewise constant in the cutoff (it changes only as pixels or vertices
     cross the cone's edge), so the search keeps the middle of the best plateau; its width
     is the resolution the images give the cutoff.
     """
-    p = objective.params[k]
-    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    d_moving = cast(d[list(objective.moving)])
+    p = space.sub[k]
     value = float(p.to_value(u[k]))
     for _ in range(rounds):
         grid = np.clip(value + np.linspace(-span, span, n), p.lo, p.hi)
         rows = np.tile(u, (n, 1))
         rows[:, k] = [p.to_unconstrained(c, nudge=False) for c in grid]
-        cost = np.asarray(_costs(objective, cast(rows), (problem, d_moving, cast(0.0))))
+        values = np.stack([space.values_at(row) for row in rows])
+        cost = np.asarray(_costs(space.residuals, jnp.asarray(values, dtype), problem))
         best = np.flatnonzero(cost <= cost.min() * (1 + 1e-12) + 1e-300)
         lo, hi = grid[max(best[0] - 1, 0)], grid[min(best[-1] + 1, n - 1)]
         value = float(0.5 * (grid[best[0]] + grid[best[-1]]))

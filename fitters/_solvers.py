@@ -4,12 +4,12 @@ Levenberg-Marquardt, Dogleg and Gauss-Newton are optimistix's own descents and s
 (`DampedNewtonDescent` or `DoglegDescent` or `NewtonDescent`, with `ClassicalTrustRegion`
 or a unit `LearningRate`), exactly as optimistix composes them, driven through the
 Hessian form of the least-squares problem: the Gauss-Newton Hessian JᵀJ (n x n), the
-gradient Jᵀr and the cost are formed once per accepted point, from one forward-mode pass
-that yields the residuals and the Jacobian together.  Each step then costs one Jacobian
-at an accepted point, or one forward evaluation at a rejected one, and a Cholesky
-factorisation of an n x n matrix; optimistix's own least-squares form instead factorises
-the augmented (m + n) x n Jacobian by QR at every step, which at image sizes (m in the
-millions) costs more than the Jacobian itself.
+gradient Jᵀr and the cost of each trial point come from one compiled function (`gram`,
+one forward-mode pass yielding the residuals and the Jacobian's rows together), the same
+one the fit's start and analysis use; the step itself is a Cholesky factorisation of an
+n x n matrix (`HessianForm.advance`, compiled once per size).  optimistix's own
+least-squares form instead factorises the augmented (m + n) x n Jacobian by QR at every
+step, which at image sizes (m in the millions) costs more than the Jacobian itself.
 
 The price is the normal equations' squared condition number: the fit scales the columns
 of J to unit norm first, which is what makes it harmless here.
@@ -128,17 +128,10 @@ def _cond(pred, true_fun, false_fun, operand):
     return eqx.combine(out, static_out[0])
 
 
-def gauss_newton(fn, y, args):
-    """(cost, gradient Jᵀr, Gauss-Newton Hessian JᵀJ) of the residual function fn at y.
-    An `fn` with a `blocks` attribute is differentiated by blocks (see `gram`)."""
-    blocks = getattr(fn, "blocks", None) or (tuple(range(y.shape[0])),)
-    r, G, g = gram(lambda y_: fn(y_, args)[0], y, blocks)
-    return 0.5 * jnp.sum(r * r), g, G
-
-
 class _State(eqx.Module):
     first_step: jax.Array
-    y_eval: jax.Array
+    y: jax.Array  # the last accepted point
+    y_eval: jax.Array  # the next trial
     search_state: eqx.Module
     f_info: optx.FunctionInfo.EvalGradHessian
     descent_state: eqx.Module
@@ -146,25 +139,19 @@ class _State(eqx.Module):
     result: optx.RESULTS
 
 
-def _sized(search_state, size):
-    if size is None:
-        return search_state
-    return eqx.tree_at(
-        lambda s: s.step_size, search_state, jnp.asarray(size, jnp.result_type(float))
-    )
-
-
 def _info(f, grad, hessian):
     operator = lx.MatrixLinearOperator(hessian, lx.positive_semidefinite_tag)
     return optx.FunctionInfo.EvalGradHessian(f, grad, operator)
 
 
-class HessianForm(optx.AbstractLeastSquaresSolver):
-    """A least-squares solver from an optimistix descent and search, fed (f, Jᵀr, JᵀJ).
+class HessianForm(eqx.Module):
+    """A least-squares solver from an optimistix descent and search, fed the Gauss-Newton
+    products (f, Jᵀr, JᵀJ) of each trial point by its caller.
 
-    `fn(y, args)` returns (residuals, aux) as for any optimistix least-squares solver;
-    y is a flat vector.  The search judges a trial point by its cost alone, so the
-    Jacobian is computed only where a step is accepted.
+    The caller evaluates one function at each trial point, the one that also gives the
+    start's and the analysis' Gram matrices (so a fit compiles it once), and `advance`,
+    compiled once per size, takes the step: the search accepts or rejects the trial by its
+    cost, the descent proposes the next trial from the last accepted point's products.
     """
 
     rtol: float
@@ -174,46 +161,53 @@ class HessianForm(optx.AbstractLeastSquaresSolver):
     norm: Callable = optx.max_norm
     initial_step_size: float | None = None
 
-    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+    def init(self, y) -> _State:
+        """The state before the first trial, which is y itself."""
         n = y.shape[0]
         f_info = _info(jnp.zeros((), y.dtype), jnp.zeros_like(y), jnp.zeros((n, n), y.dtype))
+        search_state = self.search.init(y, f_info)
+        if self.initial_step_size is not None:
+            size = jnp.asarray(self.initial_step_size, y.dtype)
+            search_state = eqx.tree_at(lambda s: s.step_size, search_state, size)
         return _State(
             first_step=jnp.array(True),
+            y=y,
             y_eval=y,
-            search_state=_sized(self.search.init(y, f_info), self.initial_step_size),
+            search_state=search_state,
             f_info=f_info,
             descent_state=self.descent.init(y, f_info),
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
         )
 
-    def step(self, fn, y, args, options, state, tags):
-        r = fn(state.y_eval, args)[0]
-        f_eval = 0.5 * jnp.sum(r * r)
+    def advance(self, state: _State, f, grad, hessian) -> _State:
+        """The step after the products (f, grad, hessian) at `state.y_eval`."""
         # The search reads only the trial's cost; the derivatives are the last accepted's.
-        trial = _info(f_eval, state.f_info.grad, state.f_info.hessian.matrix)
+        trial = _info(f, state.f_info.grad, state.f_info.hessian.matrix)
         step_size, accept, search_result, search_state = self.search.step(
-            state.first_step, y, state.y_eval, state.f_info, trial, state.search_state
+            state.first_step, state.y, state.y_eval, state.f_info, trial, state.search_state
         )
 
         def accepted(descent_state):
-            f_info = _info(*gauss_newton(fn, state.y_eval, args))
+            f_info = _info(f, grad, hessian)
             descent_state = self.descent.query(state.y_eval, f_info, descent_state)
             terminate = _small_change(
                 self.rtol,
                 self.atol,
                 self.norm,
                 state.y_eval,
-                state.y_eval - y,
-                f_info.f,
-                f_info.f - state.f_info.f,
+                state.y_eval - state.y,
+                f,
+                f - state.f_info.f,
             )
             return state.y_eval, f_info, descent_state, terminate & ~state.first_step
 
         def rejected(descent_state):
-            return y, state.f_info, descent_state, jnp.array(False)
+            return state.y, state.f_info, descent_state, jnp.array(False)
 
-        y, f_info, descent_state, terminate = _cond(accept, accepted, rejected, state.descent_state)
+        y, f_info, descent_state, terminate = _cond(
+            accept, accepted, rejected, state.descent_state
+        )
         y_descent, descent_result = self.descent.step(step_size, descent_state)
         # Also stop when the model promises less than rtol of the cost from the next step
         # (as MINPACK does): at the cost's rounding floor steps are only ever rejected, and
@@ -225,8 +219,9 @@ class HessianForm(optx.AbstractLeastSquaresSolver):
         result = optx.RESULTS.where(
             search_result == optx.RESULTS.successful, descent_result, search_result
         )
-        state = _State(
+        return _State(
             first_step=jnp.array(False),
+            y=y,
             y_eval=y + y_descent,
             search_state=search_state,
             f_info=f_info,
@@ -234,10 +229,3 @@ class HessianForm(optx.AbstractLeastSquaresSolver):
             terminate=terminate,
             result=result,
         )
-        return y, state, None
-
-    def terminate(self, fn, y, args, options, state, tags):
-        return state.terminate, state.result
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        return y, aux, {}

@@ -37,9 +37,8 @@ def start(scene, params, residuals, problem) -> Start:
     `problem` (float64: the first pixel level)."""
     u = np.array([p.to_unconstrained(p.get(scene)) for p in params])
     v = jnp.asarray(values_of(params, u))
-    G, g, r = value_gram(residuals, v, problem, jnp.asarray(SPOT_SCHEDULE[0]))
-    G, g, r = np.asarray(G), np.asarray(g), np.asarray(r)
-    rss = float(r @ r)
+    G, g, _ = value_gram(residuals, v, problem, jnp.asarray(SPOT_SCHEDULE[0]))
+    G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
     held = {i for gauge in gauges for i in gauge.held}
@@ -49,7 +48,8 @@ def start(scene, params, residuals, problem) -> Start:
         # Kept only where it lowers the cost: clamping and censoring make the model only
         # piecewise linear in the colours.
         v_try = best_colours(G, g, np.asarray(v), colours, params)
-        if float(value_rss(residuals, jnp.asarray(v_try), problem)) < rss:
+        rss = lambda v: float(value_rss(residuals, jnp.asarray(v), problem))  # noqa: E731
+        if rss(v_try) < rss(v):  # (on GL's exact edge)
             u[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
     # (The colours' columns do not depend on the colours; the others' scales are still
     # close enough to condition the solve.)

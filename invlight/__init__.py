@@ -2,6 +2,7 @@
 
 import importlib.metadata
 
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._camera import look_at as look_at
 from ._camera import orbit as orbit
 from ._camera import orthographic as orthographic

@@ -131,7 +131,7 @@ def gbuffer(
 ) -> GBuffer:
     """Ray-cast one view of ``mesh``: what each pixel centre sees, nearest hit only.
 
-    ``view`` (world to eye) and ``projection`` (GL clip matrix) follow DESIGN §3. Hits in
+    ``view`` (world to eye) and ``projection`` (GL clip matrix) follow docs/scene-format.md. Hits in
     front of the near plane or beyond the far plane are dropped, as GL clips them. Normals
     are the mesh's vertex normals (or ``vertex_normals``, (V, 3)) interpolated and
     renormalised; eye-space normals use the inverse transpose of the view's 3x3, as GL does.

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from pathlib import Path
 
 import hypothesis.strategies as st
@@ -659,12 +660,14 @@ def test_ctrl_c_stops_a_fit(image_set, tmp_path):
 def test_an_interrupted_fit_writes_its_fit_json_and_exits_130(image_set, capfd, monkeypatch):
     # What the CLI does with a fit that returns after Ctrl-C (fitters.fit catches it).
     class Interrupted:
-        stats = {"status": "interrupted", "steps": 7, "seconds": 1.0, "rmse": 0.1}
+        stats = types.SimpleNamespace(
+            status=fitters.Status.interrupted, steps=7, seconds=1.0, rmse=0.1, fit_quality={}
+        )
         warnings = ["the solver stopped before converging (interrupted) after 7 steps"]
         converged = False
 
         def to_json(self):
-            return {"format": "invlight.fit/1", "stats": self.stats}
+            return {"format": "invlight.fit/1", "stats": {"status": "interrupted", "steps": 7}}
 
     monkeypatch.setattr(fitters, "fit", lambda *args, **kwargs: Interrupted())
     out = image_set.parent / "out" / "FIT.json"
