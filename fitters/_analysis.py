@@ -21,9 +21,6 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import jacobian_blocks
-from ._solvers import gram
-
 __all__ = [
     "Analysis",
     "Degeneracy",
@@ -138,11 +135,8 @@ def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
 @eqx.filter_jit
 def value_gram(residuals, values, problem, smoothing):
     """(JᵀJ, Jᵀr, r) of `residuals` (a Residuals) at `values`, with the spot's edge
-    smoothed by `smoothing` (degrees; 0 is GL's exact edge)."""
-    r, G, g = gram(
-        lambda v: residuals(v, problem, smoothing), values, jacobian_blocks(residuals.params)
-    )
-    return G, g, r
+    smoothed by `smoothing` (degrees; 0 is GL's exact edge): `Residuals.gauss_newton`."""
+    return residuals.gauss_newton(values, problem, smoothing)
 
 
 @eqx.filter_jit
@@ -197,13 +191,13 @@ def analyse(residuals, values, problem, active, smoothing, resolution, names) ->
     """
     params = residuals.params
     v = jnp.asarray(values)
-    G, _, r = value_gram(residuals, v, problem, jnp.asarray(smoothing))
+    G, _, r = value_gram(residuals, v, problem, jnp.asarray(smoothing, v.dtype))
     G, r = np.asarray(G), np.asarray(r)
     cut = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
     if cut:
         # Everything but the cutoffs on GL's exact edge: the smoothed edge's tails light
         # pixels that no light reaches, and would make a colour seen nowhere look measured.
-        G_exact, _, r = value_gram(residuals, v, problem, jnp.asarray(0.0))
+        G_exact, _, r = value_gram(residuals, v, problem, jnp.asarray(0.0, v.dtype))
         G_exact, r = np.array(G_exact), np.asarray(r)
         G_exact[cut, :], G_exact[:, cut] = G[cut, :], G[:, cut]
         G = G_exact

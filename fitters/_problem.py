@@ -14,10 +14,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from invlight import Frames, InvlightError, prepare, shade_frames
-from invlight._render import shade_frames_soa
+from invlight import (
+    Chunk,
+    Frames,
+    InvlightError,
+    blend,
+    prepare,
+    shade_frames,
+    shade_frames_soa,
+    shade_points,
+)
 
-from ._params import records
+from ._params import jacobian_blocks, records
 
 __all__ = [
     "LOSSES",
@@ -41,6 +49,67 @@ class Problem(eqx.Module):
     censored: list[jax.Array]  # (K, 3) bool per view
     weights: list[jax.Array]  # () sqrt of each view's weight
     pixels: list[jax.Array]  # (K,) per view: the flat pixel index (row * W + column)
+    # Per chunk of `frames`: in vertex mode, which vertex pairs its pixels blend (`Pairs`),
+    # for the Gauss-Newton products in vertex space; None in fragment mode.
+    pairs: list[Pairs | None]
+
+
+class Pairs(eqx.Module):
+    """The interpolation W (pixels x vertices) of a vertex-mode chunk, laid out for the
+    Gauss-Newton products in vertex space: for Wᵀx, each pixel corner's (vertex, pixel,
+    weight), sorted by vertex; for M = Wᵀ diag(d) W, the vertex pairs (a, b) its pixels
+    blend, sorted, and each pixel's nine corner pairs (pair, pixel, w_kj1 w_kj2), sorted by
+    pair.  Sorted, the sums are segment sums over sorted indices."""
+
+    vertex: jax.Array  # (3K,) the corners' vertices, ascending
+    corner_pixel: jax.Array  # (3K,) their pixels
+    corner_weight: jax.Array  # (3K,) their barycentric weights
+    a: jax.Array  # (P,) the pairs' first vertex, ascending
+    b: jax.Array  # (P,) their second
+    pair: jax.Array  # (9K,) each pixel's corner pairs, ascending
+    pair_pixel: jax.Array  # (9K,)
+    pair_weight: jax.Array  # (9K,)
+
+    @classmethod
+    def of(cls, chunk: Chunk) -> Pairs:
+        corners = np.stack([np.asarray(c) for c in chunk.corners], axis=1)  # (K, 3)
+        w = np.stack([np.asarray(x, np.float64) for x in chunk.weights], axis=1)
+        k = np.arange(len(corners))
+        order = np.argsort(corners.ravel(), kind="stable")
+        a9, b9 = np.repeat(corners, 3, axis=1).ravel(), np.tile(corners, (1, 3)).ravel()
+        m = int(corners.max()) + 1 if corners.size else 1
+        keys, pair = np.unique(a9 * m + b9, return_inverse=True)
+        order9 = np.argsort(pair, kind="stable")
+        w9 = (np.repeat(w, 3, axis=1) * np.tile(w, (1, 3))).ravel()
+        dtype = chunk.weights[0].dtype
+        i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
+        return cls(
+            i32(corners.ravel()[order]),
+            i32(np.repeat(k, 3)[order]),
+            jnp.asarray(w.ravel()[order], dtype),
+            i32(keys // m),
+            i32(keys % m),
+            i32(pair[order9]),
+            i32(np.repeat(k, 9)[order9]),
+            jnp.asarray(w9[order9], dtype),
+        )
+
+    def transpose(self, x, m: int):
+        """Wᵀ x: pixel values (K, 3) summed onto the m vertices they blend, (m, 3)."""
+        values = self.corner_weight[:, None] * x[self.corner_pixel]
+        return jax.ops.segment_sum(values, self.vertex, m, indices_are_sorted=True)
+
+    def gram(self, d):
+        """The entries of M = Wᵀ diag(d) W, one per pair and channel (P, 3), for pixel
+        weights d (K, 3)."""
+        values = self.pair_weight[:, None] * d[self.pair_pixel]
+        return jax.ops.segment_sum(values, self.pair, self.a.shape[0], indices_are_sorted=True)
+
+    def times(self, M, J):
+        """(M Jᵀ)ᵀ = J M (M symmetric), rows (n_b, m), for vertex tangents J (n_b, m)."""
+        rows = J[:, self.b] * M[None, :]  # (n_b, P)
+        out = jax.ops.segment_sum(rows.T, self.a, J.shape[1], indices_are_sorted=True)
+        return out.T
 
 
 _INTEGER_FILES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -101,7 +170,8 @@ def make_problem(
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     frames = prepare(scene, mode, dtype, gbufs, keep)
     weights = [jnp.asarray(np.sqrt(w), dtype) for w in weights]
-    return Problem(frames, observed, censored, weights, pixels)
+    pairs = [None if c.corners is None else Pairs.of(c) for c in frames.chunks]
+    return Problem(frames, observed, censored, weights, pixels, pairs)
 
 
 def split_views(problem: Problem, r) -> list[np.ndarray]:
@@ -149,15 +219,29 @@ def residuals(
     # Channel by channel over all views at once (the shading's own layout), interleaved
     # once at the end: per-view pieces cost more than the shading in a Jacobian pass.
     channels = shade_frames_soa(material, lights, light_model, problem.frames, spot_smoothing)
+    return _interleave(
+        [_residual(problem, c, pred, loss, loss_scale) for c, pred in enumerate(channels)]
+    )
+
+
+def _joined(problem: Problem):
+    """(observed (K, 3), censored (K, 3), sqrt weight (K,)) over all views."""
     join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
-    obs, cens = join(problem.observed), join(problem.censored)
-    w = join([jnp.broadcast_to(w, (len(o),)) for w, o in zip(problem.weights, problem.observed)])
-    out = []
-    for c, pred in enumerate(channels):
-        r = pred - obs[:, c]
-        r = jnp.where(cens[:, c], jnp.minimum(r, 0), r)
-        out.append(w * r)
-    return _robust(jnp.stack(out, axis=1).reshape(-1), loss, loss_scale)
+    w = [jnp.broadcast_to(w, (len(o),)) for w, o in zip(problem.weights, problem.observed)]
+    return join(problem.observed), join(problem.censored), join(w)
+
+
+def _residual(problem: Problem, c: int, pred, loss: str, loss_scale: float):
+    """Channel c's residuals (K,) over all views from its predictions (K,): weighted,
+    censored, robust.  Elementwise in `pred`."""
+    obs, cens, w = _joined(problem)
+    r = pred - obs[:, c]
+    r = jnp.where(cens[:, c], jnp.minimum(r, 0), r)
+    return _robust(w * r, loss, loss_scale)
+
+
+def _interleave(channels):
+    return jnp.stack(channels, axis=1).reshape(-1)
 
 
 class Residuals(eqx.Module):
@@ -182,3 +266,78 @@ class Residuals(eqx.Module):
             loss=self.loss,
             loss_scale=self.loss_scale,
         )
+
+    def gauss_newton(self, values, problem: Problem, spot_smoothing=None):
+        """(JᵀJ, Jᵀr, r) at `values`, J the Jacobian of the residuals in the values.
+
+        Only the shaded points are differentiated: the pixels in fragment mode, the
+        vertices in vertex mode (often 5-10x fewer), whose tangents reach the pixels only
+        through the interpolation, a fixed linear map W.  The residuals' own
+        post-processing (weights, censoring, robust loss) is elementwise, a per-pixel
+        derivative a, so per channel JᵀJ = J_vᵀ (Wᵀ diag(a²) W) J_v and Jᵀr = J_vᵀ Wᵀ(a r):
+        the sparse vertex-pair matrix of `Pairs`, no per-pixel tangent of any parameter.
+        Colours and the rest are differentiated as separate blocks (a colour's tangent
+        never passes through the lighting terms).
+        """
+        n = len(self.params)
+        point_tangents, blocks = [], []
+        for b, channel in jacobian_blocks(self.params):
+            points, tangents = _point_rows(self, values, problem, spot_smoothing, b)
+            point_tangents.append(tangents)
+            blocks.append((jnp.array(b), channel))
+        # The pixels: per chunk, per channel; r and its derivative a, elementwise.
+        preds = [blend(c, p) for c, p in zip(problem.frames.chunks, points)]
+        join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
+        r, a = [], []
+        for c in range(3):
+            post = lambda x, c=c: _residual(problem, c, x, self.loss, self.loss_scale)  # noqa: E731
+            pred = join([p[c] for p in preds])
+            rc, ac = jax.jvp(post, (pred,), (jnp.ones_like(pred),))
+            r.append(rc)
+            a.append(ac)
+        G = jnp.zeros((n, n), values.dtype)
+        g = jnp.zeros(n, values.dtype)
+        start = 0
+        for i, (chunk, pairs) in enumerate(zip(problem.frames.chunks, problem.pairs)):
+            m = chunk.positions[0].shape[0]  # points
+            k = m if pairs is None else chunk.weights[0].shape[0]  # pixels
+            ak = jnp.stack([x[start : start + k] for x in a], axis=1)  # (k, 3)
+            rk = jnp.stack([x[start : start + k] for x in r], axis=1)
+            # Fragment: the points are the pixels; vertex: back to the vertices through Wᵀ.
+            back = ak * rk if pairs is None else pairs.transpose(ak * rk, m)
+            M = None if pairs is None else pairs.gram(ak * ak)
+            for c in range(3):
+                # The blocks that reach channel c, with their tangents (n_b, m) there.
+                here = [
+                    (b, t[i][c]) for (b, ch), t in zip(blocks, point_tangents) if ch in (None, c)
+                ]
+                if pairs is None:
+                    weighted = [J * (ak[:, c] * ak[:, c])[None, :] for _, J in here]
+                else:
+                    weighted = [pairs.times(M[:, c], J) for _, J in here]
+                for x, (bi, Ji) in enumerate(here):
+                    g = g.at[bi].add(Ji @ back[:, c])
+                    for (bj, _), Wj in list(zip(here, weighted))[x:]:
+                        Gij = Ji @ Wj.T
+                        G = G.at[bi[:, None], bj[None, :]].add(Gij)
+                        if bj is not bi:
+                            G = G.at[bj[:, None], bi[None, :]].add(Gij.T)
+            start += k
+        return G, g, _interleave(r)
+
+
+def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, block):
+    """(every chunk's point colours, and their tangents for the values `block`: per chunk
+    three (len(block), M) channels), in forward mode with the other values constant."""
+    n = values.shape[0]
+
+    def points(yb):
+        ys = [values[k] for k in range(n)]
+        for j, k in enumerate(block):
+            ys[k] = yb[j]
+        m, ls, lm = records(res.scene, list(res.params), ys)
+        return [shade_points(m, ls, lm, c, spot_smoothing) for c in problem.frames.chunks]
+
+    basis = jnp.eye(len(block), dtype=values.dtype)
+    push = lambda t: jax.jvp(points, (values[jnp.array(block)],), (t,))  # noqa: E731
+    return jax.vmap(push, out_axes=(None, 0))(basis)

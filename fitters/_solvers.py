@@ -66,41 +66,6 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2
     raise InvlightError(f"solver: unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
 
 
-def _rows(f, y, block):
-    """(f(y), the Jacobian's rows for the entries `block` of y, (len(block), m)): forward
-    mode, one tangent per entry, with the other entries constant (so tangents are formed
-    only where the block reaches) and rows, not columns, coming out (no transpose)."""
-    n = y.shape[0]
-
-    def f_block(yb):
-        ys = [y[k] for k in range(n)]
-        for j, k in enumerate(block):
-            ys[k] = yb[j]
-        return f(ys)
-
-    basis = jnp.eye(len(block), dtype=y.dtype)
-    push = lambda t: jax.jvp(f_block, (y[jnp.array(block)],), (t,))  # noqa: E731
-    return jax.vmap(push, out_axes=(None, 0))(basis)
-
-
-def gram(f, y, blocks):
-    """(f(y), JᵀJ, Jᵀr) for f of the sequence of y's scalars, J differentiated by
-    `blocks` (tuples of indices covering y): JᵀJ from the blocks' rows, block by block,
-    so that no m x n Jacobian is assembled."""
-    n = y.shape[0]
-    parts = [(jnp.array(b), *_rows(f, y, b)) for b in blocks]
-    r = parts[-1][1]
-    G = jnp.zeros((n, n), y.dtype)
-    g = jnp.zeros(n, y.dtype)
-    for i, (bi, _, Ji) in enumerate(parts):
-        g = g.at[bi].set(Ji @ r)
-        for bj, _, Jj in parts[i:]:
-            Gij = Ji @ Jj.T
-            G = G.at[bi[:, None], bj[None, :]].set(Gij)
-            G = G.at[bj[:, None], bi[None, :]].set(Gij.T)
-    return r, G, g
-
-
 def _small_change(rtol, atol, norm, y, y_diff, f, f_diff):
     """Both the step and the cost's change are within atol + rtol of their size (Cauchy
     termination, as optimistix's own least-squares solvers judge convergence)."""
@@ -205,9 +170,7 @@ class HessianForm(eqx.Module):
         def rejected(descent_state):
             return state.y, state.f_info, descent_state, jnp.array(False)
 
-        y, f_info, descent_state, terminate = _cond(
-            accept, accepted, rejected, state.descent_state
-        )
+        y, f_info, descent_state, terminate = _cond(accept, accepted, rejected, state.descent_state)
         y_descent, descent_result = self.descent.step(step_size, descent_state)
         # Also stop when the model promises less than rtol of the cost from the next step
         # (as MINPACK does): at the cost's rounding floor steps are only ever rejected, and

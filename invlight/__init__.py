@@ -19,11 +19,15 @@ from ._records import RANGES as RANGES
 from ._records import Light as Light
 from ._records import LightModel as LightModel
 from ._records import Material as Material
+from ._render import Chunk as Chunk
 from ._render import Frames as Frames
+from ._render import blend as blend
 from ._render import gbuffers as gbuffers
 from ._render import prepare as prepare
 from ._render import render as render
 from ._render import shade_frames as shade_frames
+from ._render import shade_frames_soa as shade_frames_soa
+from ._render import shade_points as shade_points
 from ._scene import FREE_FIELDS as FREE_FIELDS
 from ._scene import Scene as Scene
 from ._scene import View as View

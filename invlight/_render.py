@@ -38,7 +38,10 @@ from ._records import Light, LightModel, Material, is_concrete
 from ._shade import _interleave, shade_soa
 
 __all__ = [
+    "Chunk",
     "Frames",
+    "blend",
+    "shade_points",
     "gbuffers",
     "light_to_eye",
     "prepare",
@@ -197,10 +200,11 @@ def _take(values, index):
     return values.at[index].get(mode="promise_in_bounds")
 
 
-def _shade_chunk(material, lights, light_model, chunk: Chunk, spot_smoothing):
-    """The chunk's pixel colours as three (K,) channels."""
+def shade_points(material, lights, light_model, chunk: Chunk, spot_smoothing=None):
+    """The colours of the chunk's points (its pixels in fragment mode, its vertices in
+    vertex mode) as three (M,) channels; `lights` in world space."""
     moved = lights if chunk.frame == _IDENTITY else [light_to_eye(li, chunk.frame) for li in lights]
-    channels = shade_soa(
+    return shade_soa(
         chunk.positions,
         chunk.normals,
         material,
@@ -210,11 +214,21 @@ def _shade_chunk(material, lights, light_model, chunk: Chunk, spot_smoothing):
         spot_smoothing=spot_smoothing,
         eye=chunk.eye,
     )
+
+
+def blend(chunk: Chunk, channels):
+    """The chunk's pixel colours, three (K,) channels, from its points' (`shade_points`):
+    in vertex mode each pixel blends its triangle's corners, three weighted gathers a
+    channel (the interpolation, linear in the vertex colours)."""
     if chunk.corners is None:
-        return channels
-    # Vertex mode: the vertex colours blended per pixel, three weighted gathers a channel.
+        return tuple(channels)
     (i0, i1, i2), (w0, w1, w2) = chunk.corners, chunk.weights
     return tuple(w0 * _take(c, i0) + w1 * _take(c, i1) + w2 * _take(c, i2) for c in channels)
+
+
+def _shade_chunk(material, lights, light_model, chunk: Chunk, spot_smoothing):
+    """The chunk's pixel colours as three (K,) channels."""
+    return blend(chunk, shade_points(material, lights, light_model, chunk, spot_smoothing))
 
 
 def shade_frames_soa(
