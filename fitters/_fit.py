@@ -91,7 +91,7 @@ def fit(
         if settings.levels[0] < 1:
             # Compiled now, so that an interrupted fit can be analysed within a moment.
             v = jnp.zeros(len(params), jnp.float64)
-            value_gram.lower(residuals, v, whole, jnp.asarray(0.0)).compile()
+            value_gram.lower(residuals, v, whole, jnp.asarray(0.0, v.dtype)).compile()
         first = whole if settings.levels[0] == 1 else problem(settings.levels[0], jnp.float64)
         begin = start(scene, params, residuals, first)
         if not begin.active:

@@ -37,7 +37,7 @@ def start(scene, params, residuals, problem) -> Start:
     `problem` (float64: the first pixel level)."""
     u = np.array([p.to_unconstrained(p.get(scene)) for p in params])
     v = jnp.asarray(values_of(params, u))
-    G, g, _ = value_gram(residuals, v, problem, jnp.asarray(SPOT_SCHEDULE[0]))
+    G, g, _ = value_gram(residuals, v, problem, jnp.asarray(SPOT_SCHEDULE[0], v.dtype))
     G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
