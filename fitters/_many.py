@@ -294,12 +294,24 @@ def _shared(scene: Scene, free, hold):
 # --- the worker side --------------------------------------------------------------------
 
 
-def _init_worker() -> None:
-    """Program-level switches of a worker process: float64 on, as `invlight fit` has."""
+_CACHE: list = []  # this worker process's compilation-cache decision, once made
+
+
+def _init_worker(cache=True) -> None:
+    """Program-level switches of a worker process: float64 on, as `invlight fit` has, and
+    JAX's persistent compilation cache (`invlight.enable_compilation_cache`) when `cache`
+    says so: True (the worker's own `compilation_cache_dir()`, which honours its
+    INVLIGHT_CACHE_DIR / INVLIGHT_NO_CACHE), a folder, or False (off).  The cache is
+    process-wide and made once: a worker that has it on keeps it."""
     import jax
 
     if not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
+    if cache is not False and not _CACHE:
+        from invlight import enable_compilation_cache
+
+        # A folder that cannot be written: the worker compiles as usual (the CLI warns).
+        _CACHE.append(enable_compilation_cache(None if cache is True else cache) or "on")
 
 
 def _fit_one(job: dict) -> dict:
@@ -308,7 +320,7 @@ def _fit_one(job: dict) -> dict:
     t0 = time.perf_counter()
     worker = f"{socket.gethostname()}:{os.getpid()}"
     try:
-        _init_worker()
+        _init_worker(job.get("cache", True))
         import fitters
         from invlight import check_free, load_images, load_scene
 
@@ -353,19 +365,37 @@ def default_jobs() -> int:
         return max(os.cpu_count() or 1, 1)
 
 
-def _plugin():
-    """A worker plugin that sets the worker's switches and imports the fitter as the
-    worker starts (defined here so that dask is imported only when needed)."""
+def _plugin(cache=True):
+    """A worker plugin that sets the worker's switches (`_init_worker(cache)`) and imports
+    the fitter as the worker starts (defined here so that dask is imported only when
+    needed)."""
     from distributed.diagnostics.plugin import WorkerPlugin
 
     class InvlightWorker(WorkerPlugin):
         name = "invlight-worker"
 
+        def __init__(self, cache):
+            self.cache = cache
+
         def setup(self, worker):
-            _init_worker()
+            _init_worker(self.cache)
             import fitters  # noqa: F401  (warm: the first set does not pay the import)
 
-    return InvlightWorker()
+    return InvlightWorker(cache)
+
+
+# The embedded cluster's settings: a task whose worker dies is retried once; and glibc's
+# own malloc trimming in the workers, not Dask's MALLOC_TRIM_THRESHOLD_=65536 (which gives
+# memory back to the system after every fit step's arrays: ~1.5x the time of a set, in
+# page faults).  Dask's OMP/MKL/OPENBLAS_NUM_THREADS=1 stay: one core per worker.
+_LOCAL_CONFIG = {
+    "distributed.scheduler.allowed-failures": 1,
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+}
+
+# No dashboard, and the scheduler's HTTP server (which it starts even without one) on a
+# free port of this machine's loopback, not Dask's 8787 (taken: a warning, and another).
+_NO_DASHBOARD = {"dashboard_address": "127.0.0.1:0", "scheduler_kwargs": {"dashboard": False}}
 
 
 @contextlib.contextmanager
@@ -382,11 +412,11 @@ def local_client(jobs: int | None = None, **cluster_options):
         n_workers=jobs,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
         silence_logs=logging.ERROR,
+        **_NO_DASHBOARD,
     )
     options.update(cluster_options)
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+    with dask.config.set(_LOCAL_CONFIG):
         cluster = distributed.LocalCluster(**options)
     try:
         client = distributed.Client(cluster)
@@ -419,6 +449,7 @@ def fit_many(
     retries: int = 1,
     select: bool = False,
     share_compiled: bool = True,
+    compilation_cache=True,
     **fit_options,
 ) -> Iterator[tuple[object, SetFit | SetError]]:
     """Fit every scene of `scenes` (paths of scene.json files or set folders, globs, or
@@ -431,7 +462,12 @@ def fit_many(
     scene (default `set_names`).  `retries`: resubmissions of a task that raised (bad input
     is not retried: it is an answer).  `select`: add `model_selection` (`select_terms`) to
     converged fits.  `share_compiled`: let sets whose scenes differ only in the starting
-    values share compiled code (`_Shared`).  `fit_options` go to `fitters.fit` (solver,
+    values share compiled code (`_Shared`).  `compilation_cache`: JAX's persistent
+    compilation cache in the workers, so that a repeat run (and a worker whose peer
+    compiled the same code first) loads it: True (each worker's own default, as the
+    `invlight` command's: $INVLIGHT_CACHE_DIR or ~/.cache/invlight/xla), a folder, or
+    False.
+    `fit_options` go to `fitters.fit` (solver,
     dtype, free, max_steps, ...).
     """
     free_option = fit_options.pop("_free_option", False)  # the CLI's: errors name --free
@@ -451,6 +487,7 @@ def fit_many(
             "options": fit_options,
             "select": select,
             "share": share_compiled,
+            "cache": compilation_cache,
             "free_option": free_option,
         }
         for item, name in zip(items, names)
@@ -458,14 +495,14 @@ def fit_many(
     with contextlib.ExitStack() as stack:
         if client is None:
             client = stack.enter_context(local_client(jobs))
-        yield from _run(client, items, jobs_list, retries)
+        yield from _run(client, items, jobs_list, retries, compilation_cache)
 
 
-def _run(client, items, jobs_list, retries):
+def _run(client, items, jobs_list, retries, cache):
     import distributed
 
     try:
-        client.register_plugin(_plugin())
+        client.register_plugin(_plugin(cache))
     except Exception:  # an old or locked-down cluster: tasks set the switch themselves
         pass
     token = os.urandom(4).hex()

@@ -685,6 +685,7 @@ def _fit_many(a) -> int:
         else:
             print(line, file=sys.stderr)
 
+    _compilation_cache(a)  # one warning here when this machine's folder cannot be used
     client = None
     results = iter(())
     try:
@@ -701,6 +702,7 @@ def _fit_many(a) -> int:
             client=client,
             jobs=a.jobs,
             select=a.select,
+            compilation_cache=not a.no_cache,  # workers: their own folder (this one locally)
             **options,
         )
         for item, r in results:

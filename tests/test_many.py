@@ -54,13 +54,11 @@ def sets(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def cluster():
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+    from fitters._many import _LOCAL_CONFIG, _NO_DASHBOARD  # the embedded cluster's
+
+    with dask.config.set(_LOCAL_CONFIG):
         c = distributed.LocalCluster(
-            n_workers=2,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=50,
+            n_workers=2, threads_per_worker=1, processes=True, silence_logs=50, **_NO_DASHBOARD
         )
     client = distributed.Client(c)
     yield client
@@ -213,6 +211,35 @@ def test_ctrl_c_keeps_finished_fits_and_resume_does_the_rest(cluster, tmp_path):
     rows = {r["name"]: r for r in _summary(out)["sets"]}
     assert not rows[changed]["resumed"]
     assert sum(r["resumed"] for r in rows.values()) == 5
+
+
+def _cache_entries(folder: Path) -> set[str]:
+    return {p.name for p in folder.iterdir() if not p.name.endswith("-atime")}
+
+
+def test_workers_keep_compiled_code_in_the_cache_for_the_next_run(tmp_path):
+    # Fresh clusters (one worker each): the workers' cache is made once per process.
+    scene = _make(tmp_path / "cached", ambient=0.27)  # code of its own: compiled here
+    cache = tmp_path / "xla"
+    [(_, first)] = fitters.fit_many([scene], jobs=1, compilation_cache=cache)
+    assert isinstance(first, fitters.SetFit) and first.converged, first
+    entries = _cache_entries(cache)
+    assert entries  # the worker stored what it compiled
+    [(_, again)] = fitters.fit_many([scene], jobs=1, compilation_cache=cache)
+    assert _cache_entries(cache) == entries  # all loaded: nothing compiled anew
+    assert again.parameters == first.parameters
+
+
+@pytest.mark.slow
+def test_no_cache_reaches_the_workers(tmp_path, monkeypatch):
+    cache = tmp_path / "xla"
+    monkeypatch.setenv("INVLIGHT_CACHE_DIR", str(cache))  # the local workers inherit it
+    root = tmp_path / "sets"
+    _make(root / "a", ambient=0.29)
+    argv = ["fit", str(root), "--jobs", "1", "--quiet", "--out"]
+    assert main([*argv, str(tmp_path / "out1"), "--no-cache"]) == 0
+    assert not cache.exists()
+    assert main([*argv, str(tmp_path / "out2")]) == 0 and _cache_entries(cache)
 
 
 def test_one_scene_to_a_json_file_is_the_plain_fit_without_dask(sets, tmp_path):
