@@ -82,18 +82,23 @@ def fit(
         raise InvlightError("free: every free parameter is held; nothing to fit")
     with jax.enable_x64(True):  # the start and the analysis are float64
         gbufs = gbuffers(scene) if gbufs is None else gbufs
-        problem = lambda f, dt: make_problem(  # noqa: E731
-            scene, images, gbufs, mode=mode, dtype=dt, weights=weights, subsample=f
-        )
-        whole = problem(1.0, jnp.float64)  # the analysis: every covered pixel, float64
+        whole = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
+
+        def problem(f, dtype):
+            """The problem on a fraction f of the pixels (`whole` is all of them)."""
+            if f == 1 and dtype == jnp.float64:
+                return whole
+            return make_problem(
+                scene, images, gbufs, mode=mode, dtype=dtype, weights=weights, subsample=f
+            )
+
         residuals = Residuals(scene, tuple(params))
         spot = any(p.field == "spot_cutoff" for p in params)
         if settings.levels[0] < 1:
             # Compiled now, so that an interrupted fit can be analysed within a moment.
             v = jnp.zeros(len(params), jnp.float64)
             value_gram.lower(residuals, v, whole, jnp.asarray(0.0, v.dtype)).compile()
-        first = whole if settings.levels[0] == 1 else problem(settings.levels[0], jnp.float64)
-        begin = start(scene, params, residuals, first)
+        begin = start(scene, params, residuals, problem(settings.levels[0], jnp.float64))
         if not begin.active:
             raise InvlightError("free: the images determine none of the free parameters")
         linear = settings.loss == "linear"  # (then the solve's residuals are the analysis')

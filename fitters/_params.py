@@ -199,19 +199,15 @@ def with_values(scene, params, values):
     )
 
 
-def jacobian_blocks(params) -> tuple[tuple[tuple[int, ...], int | None], ...]:
-    """The parameters' indices split into blocks differentiated separately, each with the
-    one colour channel it reaches (None: all three).  A colour component enters the
-    shading only at its last products and only in its own channel, so the colours of each
-    channel are a block whose tangents never pass through the lighting terms nor reach
-    the other channels; the rest (shininess, attenuation, the spot) is one block."""
-    blocks = [
-        (tuple(k for k, p in enumerate(params) if p.field in COLOUR_FIELDS and p.index == c), c)
-        for c in range(3)
-    ]
-    colour = {k for b, _ in blocks for k in b}
-    blocks.append((tuple(k for k in range(len(params)) if k not in colour), None))
-    return tuple((b, c) for b, c in blocks if b)
+def jacobian_blocks(params) -> tuple[tuple[tuple[int, ...], tuple[int | None, ...]], ...]:
+    """The parameters' indices split into the colours, which enter the shading only at
+    its last products, and the rest (shininess, attenuation, the spot): differentiated
+    separately, a colour's tangent never passes through the lighting terms.  With each
+    block, the one colour channel each of its parameters reaches (None: all three)."""
+    colour = tuple(k for k, p in enumerate(params) if p.field in COLOUR_FIELDS)
+    rest = tuple(k for k in range(len(params)) if k not in colour)
+    blocks = ((colour, tuple(params[k].index for k in colour)), (rest, (None,) * len(rest)))
+    return tuple(b for b in blocks if b[0])
 
 
 def all_groups(scene) -> list[str]:

@@ -56,60 +56,59 @@ class Problem(eqx.Module):
 
 class Pairs(eqx.Module):
     """The interpolation W (pixels x vertices) of a vertex-mode chunk, laid out for the
-    Gauss-Newton products in vertex space: for Wᵀx, each pixel corner's (vertex, pixel,
-    weight), sorted by vertex; for M = Wᵀ diag(d) W, the vertex pairs (a, b) its pixels
-    blend, sorted, and each pixel's nine corner pairs (pair, pixel, w_kj1 w_kj2), sorted by
-    pair.  Sorted, the sums are segment sums over sorted indices."""
+    Gauss-Newton products in vertex space: the vertex pairs (a, b) that its pixels blend
+    (the corner pairs of each covered triangle, in ascending order of a), and each
+    pixel's nine corner pairs (j1, j2) as indices into them, with weights w_kj1 w_kj2:
+    the sparsity of M = Wᵀ diag(d) W."""
 
-    vertex: jax.Array  # (3K,) the corners' vertices, ascending
-    corner_pixel: jax.Array  # (3K,) their pixels
-    corner_weight: jax.Array  # (3K,) their barycentric weights
-    a: jax.Array  # (P,) the pairs' first vertex, ascending
-    b: jax.Array  # (P,) their second
-    pair: jax.Array  # (9K,) each pixel's corner pairs, ascending
-    pair_pixel: jax.Array  # (9K,)
-    pair_weight: jax.Array  # (9K,)
+    corners: tuple[jax.Array, jax.Array, jax.Array]  # (K,) vertex indices each
+    weights: tuple[jax.Array, jax.Array, jax.Array]  # (K,) barycentrics each
+    a: jax.Array  # (P,) the pairs' first vertices, ascending
+    b: jax.Array  # (P,)
+    pair: jax.Array  # (K, 9) each pixel's corner pairs, indices into (a, b)
+    pair_weight: jax.Array  # (K, 9)
 
     @classmethod
     def of(cls, chunk: Chunk) -> Pairs:
-        corners = np.stack([np.asarray(c) for c in chunk.corners], axis=1)  # (K, 3)
+        corners = np.stack([np.asarray(c, np.int64) for c in chunk.corners], axis=1)  # (K, 3)
         w = np.stack([np.asarray(x, np.float64) for x in chunk.weights], axis=1)
-        k = np.arange(len(corners))
-        order = np.argsort(corners.ravel(), kind="stable")
-        a9, b9 = np.repeat(corners, 3, axis=1).ravel(), np.tile(corners, (1, 3)).ravel()
         m = int(corners.max()) + 1 if corners.size else 1
-        keys, pair = np.unique(a9 * m + b9, return_inverse=True)
-        order9 = np.argsort(pair, kind="stable")
-        w9 = (np.repeat(w, 3, axis=1) * np.tile(w, (1, 3))).ravel()
+        # The covered triangles (their corner triples), then the pairs of their corners.
+        triangles, triangle = np.unique(
+            (corners[:, 0] * m + corners[:, 1]) * m + corners[:, 2], return_inverse=True
+        )
+        t = np.stack([triangles // (m * m), (triangles // m) % m, triangles % m], axis=1)
+        keys, pair = np.unique(
+            (np.repeat(t, 3, axis=1) * m + np.tile(t, (1, 3))).ravel(), return_inverse=True
+        )
         dtype = chunk.weights[0].dtype
         i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
         return cls(
-            i32(corners.ravel()[order]),
-            i32(np.repeat(k, 3)[order]),
-            jnp.asarray(w.ravel()[order], dtype),
+            chunk.corners,
+            chunk.weights,
             i32(keys // m),
             i32(keys % m),
-            i32(pair[order9]),
-            i32(np.repeat(k, 9)[order9]),
-            jnp.asarray(w9[order9], dtype),
+            i32(pair.reshape(-1, 9)[triangle.ravel()]),
+            jnp.asarray(np.repeat(w, 3, axis=1) * np.tile(w, (1, 3)), dtype),
         )
 
     def transpose(self, x, m: int):
         """Wᵀ x: pixel values (K, 3) summed onto the m vertices they blend, (m, 3)."""
-        values = self.corner_weight[:, None] * x[self.corner_pixel]
-        return jax.ops.segment_sum(values, self.vertex, m, indices_are_sorted=True)
+        out = jnp.zeros((m, x.shape[1]), x.dtype)
+        for i, w in zip(self.corners, self.weights):
+            out = out.at[i].add(w[:, None] * x, mode="promise_in_bounds")
+        return out
 
     def gram(self, d):
         """The entries of M = Wᵀ diag(d) W, one per pair and channel (P, 3), for pixel
         weights d (K, 3)."""
-        values = self.pair_weight[:, None] * d[self.pair_pixel]
-        return jax.ops.segment_sum(values, self.pair, self.a.shape[0], indices_are_sorted=True)
+        values = (self.pair_weight[:, :, None] * d[:, None, :]).reshape(-1, 3)  # (9K, 3)
+        return jax.ops.segment_sum(values, self.pair.reshape(-1), self.a.shape[0])
 
     def times(self, M, J):
         """(M Jᵀ)ᵀ = J M (M symmetric), rows (n_b, m), for vertex tangents J (n_b, m)."""
         rows = J[:, self.b] * M[None, :]  # (n_b, P)
-        out = jax.ops.segment_sum(rows.T, self.a, J.shape[1], indices_are_sorted=True)
-        return out.T
+        return jax.ops.segment_sum(rows.T, self.a, J.shape[1], indices_are_sorted=True).T
 
 
 _INTEGER_FILES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -281,10 +280,10 @@ class Residuals(eqx.Module):
         """
         n = len(self.params)
         point_tangents, blocks = [], []
-        for b, channel in jacobian_blocks(self.params):
+        for b, channels in jacobian_blocks(self.params):
             points, tangents = _point_rows(self, values, problem, spot_smoothing, b)
             point_tangents.append(tangents)
-            blocks.append((jnp.array(b), channel))
+            blocks.append((b, channels))
         # The pixels: per chunk, per channel; r and its derivative a, elementwise.
         preds = [blend(c, p) for c, p in zip(problem.frames.chunks, points)]
         join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
@@ -307,10 +306,14 @@ class Residuals(eqx.Module):
             back = ak * rk if pairs is None else pairs.transpose(ak * rk, m)
             M = None if pairs is None else pairs.gram(ak * ak)
             for c in range(3):
-                # The blocks that reach channel c, with their tangents (n_b, m) there.
-                here = [
-                    (b, t[i][c]) for (b, ch), t in zip(blocks, point_tangents) if ch in (None, c)
-                ]
+                # The parameters of each block that reach channel c, with their tangents
+                # (n_b, m) there: a colour reaches only its own channel.
+                here = []
+                for (b, channels), t in zip(blocks, point_tangents):
+                    rows = [j for j, ch in enumerate(channels) if ch in (None, c)]
+                    if rows:
+                        J = t[i][c] if len(rows) == len(b) else t[i][c][jnp.array(rows)]
+                        here.append((jnp.array([b[j] for j in rows]), J))
                 if pairs is None:
                     weighted = [J * (ak[:, c] * ak[:, c])[None, :] for _, J in here]
                 else:

@@ -624,7 +624,8 @@ def _is_collection(a) -> bool:
             return glob.has_magic(text)
         # A folder holding a scene.json (even a broken one) is one set: its errors are
         # the single fit's to report.
-        return a.scene[0].is_dir() and not (a.scene[0] / "scene.json").exists()
+        folder = a.scene[0].is_dir() and a.scene[0].suffix.lower() != ".json"
+        return folder and not (a.scene[0] / "scene.json").exists()
     except OSError:  # e.g. a name too long: the single fit reports it
         return False
 
@@ -796,5 +797,15 @@ def main(argv=None) -> int:
         return 1
 
 
+def entry() -> None:
+    """The `invlight` program: `main`, then straight out once its output is written.
+    Interpreter teardown (JAX's and XLA's, about half a second) is work no one waits
+    for: every file is complete and closed, the streams are flushed."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
