@@ -14,7 +14,7 @@ started for the call and closed after it.  Workers load each scene from its path
 themselves (nothing but the path crosses the wire; a `Scene` object is sent whole), switch
 JAX to float64 (`jax_enable_x64`, as the `invlight` command does) and send back plain
 data: the FIT.json dict.  A worker process keeps its compiled functions across the sets it
-fits (see `_Shared`).
+fits (see `_Shared`), and uses JAX's persistent compilation cache (`compilation_cache`).
 
 Nothing is lost: bad input is a `SetError` for that set and the rest go on; a set whose
 worker dies (killed, out of memory) is retried once on another worker
@@ -294,7 +294,7 @@ def _shared(scene: Scene, free, hold):
 # --- the worker side --------------------------------------------------------------------
 
 
-_CACHE: list = []  # this worker process's compilation-cache decision, once made
+_CACHE: list = []  # non-empty once this worker process has turned the cache on (or tried)
 
 
 def _init_worker(cache=True) -> None:
@@ -394,7 +394,7 @@ _LOCAL_CONFIG = {
 }
 
 # No dashboard, and the scheduler's HTTP server (which it starts even without one) on a
-# free port of this machine's loopback, not Dask's 8787 (taken: a warning, and another).
+# free port of this machine's loopback, not Dask's 8787 (when that is taken: a warning).
 _NO_DASHBOARD = {"dashboard_address": "127.0.0.1:0", "scheduler_kwargs": {"dashboard": False}}
 
 
@@ -463,12 +463,9 @@ def fit_many(
     is not retried: it is an answer).  `select`: add `model_selection` (`select_terms`) to
     converged fits.  `share_compiled`: let sets whose scenes differ only in the starting
     values share compiled code (`_Shared`).  `compilation_cache`: JAX's persistent
-    compilation cache in the workers, so that a repeat run (and a worker whose peer
-    compiled the same code first) loads it: True (each worker's own default, as the
-    `invlight` command's: $INVLIGHT_CACHE_DIR or ~/.cache/invlight/xla), a folder, or
-    False.
-    `fit_options` go to `fitters.fit` (solver,
-    dtype, free, max_steps, ...).
+    compilation cache in the workers, so that a repeat run loads its compiled code: True
+    (each worker's own default, as the `invlight` command's: $INVLIGHT_CACHE_DIR or
+    ~/.cache/invlight/xla), a folder, or False.  `fit_options` go to `fitters.fit` (solver, dtype, free, max_steps, ...).
     """
     free_option = fit_options.pop("_free_option", False)  # the CLI's: errors name --free
     _check_options(fit_options)
