@@ -465,7 +465,8 @@ def fit_many(
     values share compiled code (`_Shared`).  `compilation_cache`: JAX's persistent
     compilation cache in the workers, so that a repeat run loads its compiled code: True
     (each worker's own default, as the `invlight` command's: $INVLIGHT_CACHE_DIR or
-    ~/.cache/invlight/xla), a folder, or False.  `fit_options` go to `fitters.fit` (solver, dtype, free, max_steps, ...).
+    ~/.cache/invlight/xla), a folder, or False.  `fit_options` go to `fitters.fit`
+    (solver, dtype, free, max_steps, ...).
     """
     free_option = fit_options.pop("_free_option", False)  # the CLI's: errors name --free
     _check_options(fit_options)
