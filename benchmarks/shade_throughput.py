@@ -4,13 +4,13 @@ Headline (issue #11): 10^6 points, one positional spotlight with attenuation, lo
 every record passed to `jax.jit` as an argument (traced: the general path, nothing
 specialised away), float32 and float64.  Timed in interleaved rounds, medians reported:
 
-- the (N, 3) array-of-structures kernel `shade` was before (`benchmarks/_shade_aos.py`);
 - `invlight.shade`, the public (N, 3) -> (N, 3) API over the structure-of-arrays kernel;
-- `invlight._shade.shade_soa`, the kernel itself ((x, y, z) in, (r, g, b) out, (N,) each);
+- `invlight.shade_soa`, the kernel itself ((x, y, z) in, (r, g, b) out, (N,) each);
 - the memory bound: one XLA add over the same bytes (6N floats read, 3N written).
 
-Then the forward evaluation of a vertex-mode fit's residuals and its Gauss-Newton products
-(spot_sphere, 8 views at 128x128), and the older table: the general path over sizes and light
+Then a fit's forward evaluation and its Gauss-Newton products by plain jax.jacfwd and by
+the fitter's `Residuals.gauss_newton`, in forward evaluations (spot_sphere, 8 views at
+128x128, both modes), and the older table: the general path over sizes and light
 counts (infinite viewer), and the specialised path of a simple scene (records closed over as
 constants).  Compile time (trace + lower + compile) is reported separately from the median
 of repeated runs (at least 5; more while they fit in ~1.5 s).
@@ -30,12 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import invlight
-from invlight._shade import shade_soa
-
-try:
-    from _shade_aos import shade as shade_aos
-except ImportError:  # run from elsewhere
-    from benchmarks._shade_aos import shade as shade_aos
+from invlight import shade_soa
 
 jax.config.update("jax_enable_x64", True)  # both float32 and float64 rows
 
@@ -121,7 +116,6 @@ def headline(n, rounds):
 
         cells = {
             "memory bound (XLA add, same bytes)": compiled(lambda x: x[: 3 * n] + x[3 * n :], x),
-            "before: (N, 3) kernel": compiled(lambda P, N, *r: shade_aos(P, N, *r), P, N, *scene),
             "invlight.shade, (N, 3) API": compiled(
                 lambda P, N, *r: invlight.shade(P, N, *r), P, N, *scene
             ),
@@ -143,54 +137,54 @@ def headline(n, rounds):
 
 
 def fit_rows(rounds):
-    """Vertex-mode residuals (forward) and J^T J, J^T r from one forward-mode pass over 14
-    scalars (material ambient, diffuse, specular, shininess; k0, k1, k2; spot exponent) on
-    spot_sphere, 8 views at 128x128, float32 and float64."""
-    import equinox as eqx
-
+    """A fit's residuals (one forward evaluation) and its Gauss-Newton products (J^T J,
+    J^T r): by plain jax.jacfwd of the residuals, and by the fitter's own
+    `Residuals.gauss_newton` (vertex space, colours per channel), on spot_sphere, 8 views
+    at 128x128, the scene's 14 free scalars (cutoff held), both modes, float32 and
+    float64."""
     import data_synth
-    from fitters._problem import make_problem, residuals
+    import fitters
 
     synthetic = data_synth.make("spot_sphere", views=8, size=(128, 128), shading="vertex")
     scene = synthetic.scene
+    scene = scene.replace(free=tuple(g for g in scene.free if not g.endswith("spot_cutoff")))
     gbufs = invlight.gbuffers(scene)
-    m, light = scene.material, scene.lights[0]
-    start = np.concatenate(
-        [m.ambient, m.diffuse, m.specular, [m.shininess], light.attenuation, [light.spot_exponent]]
-    )
-
-    def records(x):
-        fields = (x[0:3], x[3:6], x[6:9], x[9])
-        mat = eqx.tree_at(lambda m: (m.ambient, m.diffuse, m.specular, m.shininess), m, fields)
-        li = eqx.tree_at(lambda li: (li.attenuation, li.spot_exponent), light, (x[10:13], x[13]))
-        return mat, [li, *scene.lights[1:]], scene.light_model
-
-    def forward(x, problem):
-        return residuals(*records(x), problem)
-
-    def gauss_newton(x, problem):
-        J, r = jax.jacfwd(lambda y: (forward(y, problem),) * 2, has_aux=True)(x)
-        return J.T @ J, J.T @ r
-
+    params = fitters.free_parameters(scene)
+    res = fitters.Residuals(scene, tuple(params))
     rows = []
-    for dtype in (jnp.float32, jnp.float64):
-        problem = make_problem(scene, synthetic.images, gbufs, dtype=dtype)
-        x = jnp.asarray(start, dtype)
-        cells = {
-            "residuals": (jax.jit(forward), (x, problem)),
-            "J^T J, J^T r": (jax.jit(gauss_newton), (x, problem)),
-        }
-        m_res = int(forward(x, problem).shape[0])
-        for what, (median_s, min_s) in interleaved(cells, rounds).items():
-            rows.append(
-                dict(
-                    dtype=np.dtype(dtype).name,
-                    what=what,
-                    residuals=m_res,
-                    median_ms=1e3 * median_s,
-                    min_ms=1e3 * min_s,
+    for mode in ("vertex", "fragment"):
+        for dtype in (jnp.float32, jnp.float64):
+            problem = fitters.make_problem(scene, synthetic.images, gbufs, mode=mode, dtype=dtype)
+            x = jnp.asarray([p.get(scene) for p in params], dtype)
+            edge = jnp.asarray(0.0, dtype)
+
+            def jacfwd(x, problem):
+                J = jax.jacfwd(lambda y: res(y, problem, edge))(x)
+                return J.T @ J, J.T @ res(x, problem, edge)
+
+            cells = {
+                "residuals": (jax.jit(lambda x, p: res(x, p, edge)), (x, problem)),
+                "J^T J, J^T r by jax.jacfwd": (jax.jit(jacfwd), (x, problem)),
+                "J^T J, J^T r by Residuals.gauss_newton": (
+                    jax.jit(lambda x, p: res.gauss_newton(x, p, edge)),
+                    (x, problem),
+                ),
+            }
+            m_res = int(res(x, problem, edge).shape[0])
+            medians = interleaved(cells, rounds)
+            forward = medians["residuals"][0]
+            for what, (median_s, min_s) in medians.items():
+                rows.append(
+                    dict(
+                        mode=mode,
+                        dtype=np.dtype(dtype).name,
+                        what=what,
+                        residuals=m_res,
+                        median_ms=1e3 * median_s,
+                        min_ms=1e3 * min_s,
+                        forward_evaluations=median_s / forward,
+                    )
                 )
-            )
     return rows
 
 
@@ -284,9 +278,9 @@ def main():
             f"({got['mpl_per_s']:.1f})"
         )
 
-    print("\nvertex-mode fit, spot_sphere 8 views 128x128 (14 scalars, one jacfwd pass)")
-    print("| dtype | evaluation | residuals | median ms | min ms |")
-    print("|---|---|---|---|---|")
+    print("\na fit's evaluations, spot_sphere 8 views 128x128 (14 free scalars, cutoff held)")
+    print("| mode | dtype | evaluation | residuals | median ms | min ms | forward evaluations |")
+    print("|---|---|---|---|---|---|---|")
     try:
         fit = fit_rows(rounds)
     except ImportError as e:  # fitters or data_synth unavailable
@@ -294,8 +288,8 @@ def main():
         fit = []
     for r in fit:
         print(
-            f"| {r['dtype']} | {r['what']} | {r['residuals']:,} | {r['median_ms']:.1f} "
-            f"| {r['min_ms']:.1f} |",
+            f"| {r['mode']} | {r['dtype']} | {r['what']} | {r['residuals']:,} "
+            f"| {r['median_ms']:.1f} | {r['min_ms']:.1f} | {r['forward_evaluations']:.1f} |",
             flush=True,
         )
 

@@ -130,6 +130,17 @@ class Parameter:
             return u / math.sqrt(u * u + 1)
         return (self.hi - self.lo) * math.cos(u) / 2
 
+    def at_bound(self, u: float) -> int | None:
+        """-1 or +1 when u is on the lower or upper bound of the range (within 1e-3 of the
+        flat point of the transform, where dv/du vanishes), else None."""
+        if self.lo == -math.inf:
+            return None
+        if self.hi == math.inf:
+            return -1 if abs(u) < 1e-3 else None
+        if abs(math.cos(u)) < 1e-3:
+            return -1 if math.sin(u) < 0 else 1
+        return None
+
     def to_unconstrained(self, v: float, nudge: bool = True) -> float:
         """The u whose value is v.  With `nudge` (for starts), a value on a bound is moved
         1e-3 of the way in: there the transform is flat and a solver could not leave it."""
@@ -171,12 +182,16 @@ def records(scene, params: list[Parameter], values):
     for k, p in enumerate(params):
         by_group.setdefault(p.group, []).append((p.index, values[k]))
     for group, entries in by_group.items():
-        base = jnp.asarray(group_value(scene, group), dtype)
+        base = group_value(scene, group)
         if entries[0][0] is None:
             new = entries[0][1]
+        elif len(entries) == base.size:  # every component free: no scene value in the code
+            new = jnp.stack([jnp.asarray(v, dtype) for _, v in sorted(entries, key=_first)])
         else:
-            new = base.at[jnp.array([i for i, _ in entries])].set(
-                jnp.stack([v for _, v in entries])
+            new = (
+                jnp.asarray(base, dtype)
+                .at[jnp.array([i for i, _ in entries])]
+                .set(jnp.stack([v for _, v in entries]))
             )
         kind, light, field, _ = parse_name(group)
         if kind == "material":
@@ -186,6 +201,10 @@ def records(scene, params: list[Parameter], values):
         else:
             lights[light] = eqx.tree_at(lambda r: getattr(r, field), lights[light], new)
     return material, lights, model
+
+
+def _first(entry):
+    return entry[0]
 
 
 def with_values(scene, params, values):

@@ -46,6 +46,7 @@ ANNEAL_TOLERANCES = (1e-4, 1e-8)  # each annealing stage only brings the next on
 STALL = 10  # steps without progress that end a trust-region solve
 SETTLED = 100  # an improving step that moves no value by more than SETTLED * rtol ends it
 CUTOFF_ROUNDS = 2  # search every cutoff, then refit the rest; this many times
+BOUND_RESTARTS = 3  # at most, per stage: off a bound the cost falls away from (held_by_bounds)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,17 +180,44 @@ def solve(settings: Settings, space: Space, stages, u, d, problems, report) -> S
                 status = Status.interrupted
                 break
             continue
-        limit = int(min(stage.limit, settings.max_steps - len(costs)))
-        run = run_stage(
-            settings, space, stage, u, d, problems[stage.level], limit, report, len(costs)
-        )
-        u, status, result = run.u, run.status, run.result
-        costs += run.costs
-        times += run.step_seconds
-        seconds += run.seconds
+        for _ in range(1 + BOUND_RESTARTS):
+            limit = int(min(stage.limit, settings.max_steps - len(costs)))
+            run = run_stage(
+                settings, space, stage, u, d, problems[stage.level], limit, report, len(costs)
+            )
+            u, status, result = run.u, run.status, run.result
+            costs += run.costs
+            times += run.step_seconds
+            seconds += run.seconds
+            if status is not Status.converged or not isinstance(stage.solver, HessianForm):
+                break
+            stuck = held_by_bounds(space, stage, u, problems[stage.level], settings.jdtype)
+            if not stuck:
+                break
+            # Off the bound (where the transform is flat and the solver cannot leave),
+            # as a start is, and on from there.
+            u = np.array(u)
+            for k in stuck:
+                p = space.sub[k]
+                u[k] = p.to_unconstrained(p.to_value(u[k]))
         if status is Status.interrupted:
             break
     return Solution(u, status, result, tuple(costs), tuple(times), seconds, resolution)
+
+
+def held_by_bounds(space: Space, stage: Run, u, problem, dtype) -> list[int]:
+    """The moving scalars that sit on a bound of their range although the cost falls
+    into it (the value-space gradient points inside): a transform is flat at its bounds,
+    so a solve that reaches one cannot leave it by itself."""
+    at_bound = {k: side for k in stage.moving if (side := space.sub[k].at_bound(u[k])) is not None}
+    if not at_bound:
+        return []
+    values = jnp.asarray(space.values_at(u), dtype)
+    smoothing = jnp.asarray(stage.width if stage.smoothed else 0.0, dtype)
+    _, g, _ = value_gram(space.residuals, values, problem, smoothing)
+    g = np.asarray(g, np.float64)[np.asarray(space.active)]
+    # d cost / d value < 0 at the lower bound: the cost falls inside; > 0 at the upper.
+    return [k for k, side in at_bound.items() if (g[k] < 0 if side < 0 else g[k] > 0)]
 
 
 def run_stage(

@@ -37,5 +37,6 @@ from ._scene import load_scene as load_scene
 from ._scene import save_scene as save_scene
 from ._scene import scene_to_dict as scene_to_dict
 from ._shade import shade as shade
+from ._shade import shade_soa as shade_soa
 
 __version__ = importlib.metadata.version("invlight")
