@@ -25,7 +25,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from invlight import InvlightError, Scene, View, check_free, render, save_scene, write_image
+from invlight import (
+    SHADINGS,
+    InvlightError,
+    Scene,
+    View,
+    check_free,
+    render,
+    save_scene,
+    write_image,
+)
 
 from ._noise import NoiseSpec, apply_noise, clip, expose, parse_noise
 from ._presets import PRESETS, Preset
@@ -275,7 +284,7 @@ def make(
     truth = p.build(n_views, width, height)
     truth = expose(truth, spec.exposure)
     truth = truth.replace(
-        shading=_choice(shading, "shading", truth.shading, ("fragment", "vertex")),
+        shading=_choice(shading, "shading", truth.shading, SHADINGS),
         views=tuple(
             View(
                 f"images/{k:03d}{FORMATS[format]}",

@@ -41,6 +41,7 @@ __all__ = [
     "Assessment",
     "assess",
     "assess_fit",
+    "image_metrics",
     "noise_floor",
     "quantisation_floor",
     "view_residuals",
@@ -308,7 +309,36 @@ def assess_problem(scene, problem, r, n_params: int = 0) -> Assessment:
     names = [f"views[{i}] ({v.image})" for i, v in enumerate(scene.views)]
     pixels = [np.asarray(p) for p in problem.pixels]
     widths = [v.width for v in scene.views]
-    return assess(residuals, floors, names, pixels=pixels, widths=widths, n_params=n_params)
+    result = assess(residuals, floors, names, pixels=pixels, widths=widths, n_params=n_params)
+    for stats, view, observed, r, pixel in zip(
+        result.views, scene.views, problem.observed, residuals, pixels
+    ):
+        stats.update(image_metrics(np.asarray(observed), r, pixel, view.width, view.height))
+    return result
+
+
+def image_metrics(observed, r, pixel, width: int, height: int) -> dict:
+    """scikit-image's PSNR and SSIM of the fitted view against the observed one (linear
+    values, data range 1): PSNR over the fitted pixels, SSIM over the box that holds them
+    (the pixels not fitted equal in both)."""
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+    if len(pixel) == 0 or not np.all(np.isfinite(r)):
+        return {"psnr": None, "ssim": None}
+    fitted = observed + r
+    with np.errstate(divide="ignore"):
+        psnr = float(peak_signal_noise_ratio(observed, fitted, data_range=1.0))
+    rows, cols = np.divmod(pixel, width)
+    box = np.s_[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
+    a, b = np.zeros((height, width, 3)), np.zeros((height, width, 3))
+    a.reshape(-1, 3)[pixel], b.reshape(-1, 3)[pixel] = observed, fitted
+    a, b = a[box], b[box]
+    if min(a.shape[:2]) < 7:  # SSIM's window
+        return {"psnr": psnr, "ssim": None}
+    return {
+        "psnr": psnr,
+        "ssim": float(structural_similarity(a, b, data_range=1.0, channel_axis=2)),
+    }
 
 
 def assess_fit(scene, images, gbufs, fitted_scene, *, mode=None, n_params: int = 0) -> Assessment:

@@ -29,6 +29,7 @@ from ._render import shade_frames as shade_frames
 from ._render import shade_frames_soa as shade_frames_soa
 from ._render import shade_points as shade_points
 from ._scene import FREE_FIELDS as FREE_FIELDS
+from ._scene import SHADINGS as SHADINGS
 from ._scene import Scene as Scene
 from ._scene import View as View
 from ._scene import check_free as check_free

@@ -35,6 +35,7 @@ import numpy as np
 from ._camera import is_orthographic
 from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
+from ._scene import SHADINGS
 from ._shade import _interleave, shade_soa
 
 __all__ = [
@@ -50,7 +51,6 @@ __all__ = [
     "shade_frames_soa",
 ]
 
-MODES = ("fragment", "vertex")
 _IDENTITY = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
 
 
@@ -153,8 +153,8 @@ def prepare(scene, mode: str | None = None, dtype=jnp.float32, gbufs=None, keep=
     `keep`, one boolean mask per view over its covered pixels, shades only those (pixel
     subsampling for fitters)."""
     mode = scene.shading if mode is None else mode
-    if mode not in MODES:
-        raise ValueError(f"`mode` must be one of {MODES}; got {mode!r}")
+    if mode not in SHADINGS:
+        raise ValueError(f"`mode` must be one of {SHADINGS}; got {mode!r}")
     gbufs = gbuffers(scene) if gbufs is None else gbufs
     keep = [np.ones(len(gb.pixel), bool) for gb in gbufs] if keep is None else keep
     # Consecutive rigid views share one world-space chunk; any other view is its own.
