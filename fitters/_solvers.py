@@ -28,10 +28,9 @@ import optimistix as optx
 
 from invlight import InvlightError
 
-__all__ = ["SOLVERS", "TRUST_REGION", "HessianForm", "make_solver"]
+__all__ = ["MINIMISERS", "SOLVERS", "HessianForm", "make_solver"]
 
 SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
-TRUST_REGION = ("lm", "dogleg", "gn")  # the least-squares solvers (HessianForm)
 MINIMISERS = ("bfgs", "adam")  # minimise the cost as a scalar
 
 
