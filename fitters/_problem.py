@@ -20,7 +20,6 @@ from invlight import (
     InvlightError,
     blend,
     prepare,
-    shade_frames,
     shade_frames_soa,
     shade_points,
 )
@@ -33,7 +32,6 @@ __all__ = [
     "Residuals",
     "clips_at_one",
     "make_problem",
-    "predicted",
     "residuals",
     "split_views",
 ]
@@ -184,10 +182,6 @@ def split_views(problem: Problem, r) -> list[np.ndarray]:
     ]
 
 
-def predicted(material, lights, light_model, problem: Problem, spot_smoothing=None):
-    return shade_frames(material, lights, light_model, problem.frames, spot_smoothing)
-
-
 def _robust(r, loss: str, scale: float):
     """Residuals whose squares are the robust loss rho(r^2) (scipy's convention)."""
     if loss == "linear":
@@ -218,8 +212,9 @@ def residuals(
     # Channel by channel over all views at once (the shading's own layout), interleaved
     # once at the end: per-view pieces cost more than the shading in a Jacobian pass.
     channels = shade_frames_soa(material, lights, light_model, problem.frames, spot_smoothing)
+    joined = _joined(problem)
     return _interleave(
-        [_residual(problem, c, pred, loss, loss_scale) for c, pred in enumerate(channels)]
+        [_residual(joined, c, pred, loss, loss_scale) for c, pred in enumerate(channels)]
     )
 
 
@@ -230,10 +225,10 @@ def _joined(problem: Problem):
     return join(problem.observed), join(problem.censored), join(w)
 
 
-def _residual(problem: Problem, c: int, pred, loss: str, loss_scale: float):
-    """Channel c's residuals (K,) over all views from its predictions (K,): weighted,
-    censored, robust.  Elementwise in `pred`."""
-    obs, cens, w = _joined(problem)
+def _residual(joined, c: int, pred, loss: str, loss_scale: float):
+    """Channel c's residuals (K,) over all views from its predictions (K,), given
+    `_joined(problem)`: weighted, censored, robust.  Elementwise in `pred`."""
+    obs, cens, w = joined
     r = pred - obs[:, c]
     r = jnp.where(cens[:, c], jnp.minimum(r, 0), r)
     return _robust(w * r, loss, loss_scale)
@@ -287,9 +282,9 @@ class Residuals(eqx.Module):
         # The pixels: per chunk, per channel; r and its derivative a, elementwise.
         preds = [blend(c, p) for c, p in zip(problem.frames.chunks, points)]
         join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
-        r, a = [], []
+        r, a, joined = [], [], _joined(problem)
         for c in range(3):
-            post = lambda x, c=c: _residual(problem, c, x, self.loss, self.loss_scale)  # noqa: E731
+            post = lambda x, c=c: _residual(joined, c, x, self.loss, self.loss_scale)  # noqa: E731
             pred = join([p[c] for p in preds])
             rc, ac = jax.jvp(post, (pred,), (jnp.ones_like(pred),))
             r.append(rc)

@@ -98,7 +98,7 @@ def _fractions(text: str) -> tuple[float, ...]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from fitters import QUALITIES, SOLVERS  # (every command imports them anyway)
+    from fitters import LOSSES, QUALITIES, SOLVERS  # (every command imports them anyway)
 
     from ._scene import SHADINGS
 
@@ -210,7 +210,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--mode", choices=SHADINGS, help="shading mode (default: the scene's)")
     f.add_argument(
         "--loss",
-        choices=("linear", "huber", "cauchy"),
+        choices=LOSSES,
         default="linear",
         help="robust loss of the residuals (huber or cauchy for views that do not fit)",
     )
@@ -541,11 +541,7 @@ def _fit(a) -> int:
 
     gbufs = gbuffers(scene)  # computed once: the camera checks and the fit share them
     _camera_checks(scene, images, gbufs)
-    options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
-    if a.dtype:
-        options["dtype"] = a.dtype
-    if a.subsample:
-        options["subsample"] = a.subsample
+    options = _fit_options(a)
     free = a.free
     if free == ["auto"]:
         free = "auto"
@@ -553,34 +549,12 @@ def _fit(a) -> int:
         free = list(check_free(free, len(scene.lights), "--free"))
     progress = _FitProgress(a.progress or (not a.quiet and sys.stderr.isatty()), a.max_steps)
     with _CtrlC(), progress:
-        result = fitters.fit(
-            scene,
-            images,
-            gbufs=gbufs,
-            solver=a.solver,
-            free=free,
-            max_steps=a.max_steps,
-            mode=a.mode,
-            loss=a.loss,
-            loss_scale=a.loss_scale,
-            callback=progress,
-            **options,
-        )
+        result = fitters.fit(scene, images, gbufs=gbufs, free=free, callback=progress, **options)
     out = result.to_json()
     quality = result.stats.fit_quality
     if a.select and result.converged:
         with _CtrlC():
-            out["model_selection"] = fitters.select_terms(
-                scene,
-                images,
-                full=result,
-                solver=a.solver,
-                mode=a.mode,
-                loss=a.loss,
-                loss_scale=a.loss_scale,
-                max_steps=a.max_steps,
-                **options,
-            )
+            out["model_selection"] = fitters.select_terms(scene, images, full=result, **options)
     fitters.write_json(a.out, out)
     if a.report:
         fitters.write_report(a.report, scene, [im[..., :3] for im in images], result)
@@ -602,6 +576,20 @@ def _fit(a) -> int:
     if not result.converged:
         return EXIT_NOT_CONVERGED
     return EXIT_POOR_FIT if quality and quality["verdict"] == "poor" else 0
+
+
+def _fit_options(a) -> dict:
+    """`fitters.fit`'s options from the command line, but for the free groups."""
+    import fitters
+
+    options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
+    if a.dtype:
+        options["dtype"] = a.dtype
+    if a.subsample:
+        options["subsample"] = a.subsample
+    options.update(solver=a.solver, max_steps=a.max_steps, mode=a.mode, loss=a.loss)
+    options["loss_scale"] = a.loss_scale
+    return options
 
 
 def _compilation_cache(a) -> None:
@@ -649,17 +637,11 @@ def _fit_many(a) -> int:
         raise InvlightError("--report: not available for several image sets")
     items = fitters.expand_inputs(a.scene)
     names = fitters.set_names(items)
-    options = dict(fitters.QUALITIES[a.quality]) if a.quality else {}
-    if a.dtype:
-        options["dtype"] = a.dtype
-    if a.subsample:
-        options["subsample"] = a.subsample
+    options = _fit_options(a)
     if a.free == ["auto"]:
         options["free"] = "auto"
     elif a.free is not None:
         options.update(free=list(a.free), _free_option=True)
-    options.update(solver=a.solver, max_steps=a.max_steps, mode=a.mode, loss=a.loss)
-    options["loss_scale"] = a.loss_scale
 
     rows: dict[str, dict] = {}
     todo = []
