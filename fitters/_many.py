@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from invlight import InvlightError, Scene, scene_to_dict
+from invlight import InvlightError, Scene, scene_file, scene_to_dict
 
 from ._params import parse_name
 
@@ -128,15 +128,6 @@ class SetError(Exception):
 
 
 # --- inputs: files, folders, globs; names; content hashes --------------------------------
-
-
-def scene_file(path) -> Path:
-    """SCENE.json, or an image set's folder holding one."""
-    path = Path(path)
-    try:
-        return path / "scene.json" if (path / "scene.json").is_file() else path
-    except OSError:
-        return path
 
 
 def expand_inputs(items: Iterable) -> list:

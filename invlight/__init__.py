@@ -36,6 +36,7 @@ from ._scene import check_free as check_free
 from ._scene import load_images as load_images
 from ._scene import load_scene as load_scene
 from ._scene import save_scene as save_scene
+from ._scene import scene_file as scene_file
 from ._scene import scene_to_dict as scene_to_dict
 from ._shade import shade as shade
 from ._shade import shade_soa as shade_soa

@@ -44,6 +44,7 @@ __all__ = [
     "load_images",
     "load_scene",
     "save_scene",
+    "scene_file",
     "scene_from_dict",
     "scene_to_dict",
 ]
@@ -303,6 +304,15 @@ def _unknown(what: str, name: str, allowed, listing: str, candidates=None) -> st
 
 
 # --- scene.json -> Scene ------------------------------------------------------------------
+
+
+def scene_file(path) -> Path:
+    """SCENE.json, or an image set's folder holding one: the scene file to load."""
+    path = Path(path)
+    try:
+        return path / "scene.json" if (path / "scene.json").is_file() else path
+    except OSError:  # e.g. a name too long: load_scene reports it
+        return path
 
 
 def load_scene(path) -> Scene:

@@ -299,22 +299,14 @@ def _synth(a) -> int:
     return 0
 
 
-def _scene_file(path: Path) -> Path:
-    """SCENE.json, or an image set's folder holding one."""
-    try:
-        return path / "scene.json" if (path / "scene.json").is_file() else path
-    except OSError:  # e.g. a name too long: load_scene reports it
-        return path
-
-
 def _render(a) -> int:
     from ._gbuffer import gbuffer
     from ._image import write_image
     from ._render import render
-    from ._scene import load_scene
+    from ._scene import load_scene, scene_file
 
     _check_writable(a.out, "--out", "folder")
-    scene = load_scene(_scene_file(a.scene))
+    scene = load_scene(scene_file(a.scene))
     _refuse_overwrite([a.out / view.image for view in scene.views], a.force, "render")
     gbufs = []
     for i, view in enumerate(scene.views):  # the slow part; show progress on big sets
@@ -402,9 +394,9 @@ def _camera_checks(scene, images, gbufs) -> None:
 def _check(a) -> int:
     from ._check import check_cameras, format_checks
     from ._render import gbuffers
-    from ._scene import load_images, load_scene
+    from ._scene import load_images, load_scene, scene_file
 
-    scene = load_scene(_scene_file(a.scene))
+    scene = load_scene(scene_file(a.scene))
     images = load_images(scene)
     checks = check_cameras(scene, images, gbuffers(scene))
     print(format_checks(checks))
@@ -517,11 +509,11 @@ def _fit(a) -> int:
 
     import fitters
 
-    from ._scene import check_free, load_images, load_scene
+    from ._scene import check_free, load_images, load_scene, scene_file
 
     # Every check that needs no computing comes first: a bad path fails in a second, not
     # after the fit.
-    scene_path = _scene_file(a.scene)
+    scene_path = scene_file(a.scene)
     _check_writable(a.out, "--out", "file")
     if a.out.absolute() == scene_path.absolute():
         raise InvlightError(f"--out {str(a.out)!r}: is the scene file itself")
