@@ -57,7 +57,12 @@ class Pairs(eqx.Module):
     Gauss-Newton products in vertex space: the vertex pairs (a, b) that its pixels blend
     (the corner pairs of each covered triangle, in ascending order of a), and each
     pixel's nine corner pairs (j1, j2) as indices into them, with weights w_kj1 w_kj2:
-    the sparsity of M = Wᵀ diag(d) W."""
+    the sparsity of M = Wᵀ diag(d) W.
+
+    `base` is M for d = the squared view weights, which it is for the linear loss but at
+    censored pixels (the clipped ones, `censored`: a fixed, usually small set), so that a
+    fit's products scatter only those: the full scatter over 9 pairs per pixel costs
+    several forward evaluations."""
 
     corners: tuple[jax.Array, jax.Array, jax.Array]  # (K,) vertex indices each
     weights: tuple[jax.Array, jax.Array, jax.Array]  # (K,) barycentrics each
@@ -65,9 +70,13 @@ class Pairs(eqx.Module):
     b: jax.Array  # (P,)
     pair: jax.Array  # (K, 9) each pixel's corner pairs, indices into (a, b)
     pair_weight: jax.Array  # (K, 9)
+    base: jax.Array  # (P,): M for d = the squared view weights
+    censored: jax.Array  # (C,) the pixels with a censored channel
 
     @classmethod
-    def of(cls, chunk: Chunk) -> Pairs:
+    def of(cls, chunk: Chunk, weight: np.ndarray, censored: np.ndarray) -> Pairs:
+        """`weight` (K,): each pixel's view weight (sqrt); `censored` (K,): whether any of
+        its channels is censored."""
         corners = np.stack([np.asarray(c, np.int64) for c in chunk.corners], axis=1)  # (K, 3)
         w = np.stack([np.asarray(x, np.float64) for x in chunk.weights], axis=1)
         m = int(corners.max()) + 1 if corners.size else 1
@@ -81,13 +90,20 @@ class Pairs(eqx.Module):
         )
         dtype = chunk.weights[0].dtype
         i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
+        pixel_pair = pair.reshape(-1, 9)[triangle.ravel()]
+        pair_weight = np.repeat(w, 3, axis=1) * np.tile(w, (1, 3))
+        base = np.bincount(
+            pixel_pair.ravel(), (pair_weight * weight[:, None] ** 2).ravel(), len(keys)
+        )
         return cls(
             chunk.corners,
             chunk.weights,
             i32(keys // m),
             i32(keys % m),
-            i32(pair.reshape(-1, 9)[triangle.ravel()]),
-            jnp.asarray(np.repeat(w, 3, axis=1) * np.tile(w, (1, 3)), dtype),
+            i32(pixel_pair),
+            jnp.asarray(pair_weight, dtype),
+            jnp.asarray(base, dtype),
+            i32(np.flatnonzero(censored)),
         )
 
     def transpose(self, x, m: int):
@@ -97,11 +113,22 @@ class Pairs(eqx.Module):
             out = out.at[i].add(w[:, None] * x, mode="promise_in_bounds")
         return out
 
-    def gram(self, d):
+    def gram(self, d, pixels=None):
         """The entries of M = Wᵀ diag(d) W, one per pair and channel (P, 3), for pixel
-        weights d (K, 3)."""
-        values = (self.pair_weight[:, :, None] * d[:, None, :]).reshape(-1, 3)  # (9K, 3)
-        return jax.ops.segment_sum(values, self.pair.reshape(-1), self.a.shape[0])
+        weights d (K, 3); with `pixels` (C,), the sum over those pixels only, d (C, 3)."""
+        pair, weight = (self.pair, self.pair_weight) if pixels is None else (
+            self.pair[pixels], self.pair_weight[pixels]
+        )  # fmt: skip
+        values = (weight[:, :, None] * d[:, None, :]).reshape(-1, 3)  # (9K, 3)
+        return jax.ops.segment_sum(values, pair.reshape(-1), self.a.shape[0])
+
+    def linear_gram(self, a, w):
+        """M for the derivatives a (K, 3) of the linear loss's residuals, which are the view
+        weights w (K,) but at the censored pixels: `base` plus their difference there."""
+        if self.censored.shape[0] == 0:
+            return jnp.broadcast_to(self.base[:, None], (self.base.shape[0], 3))
+        c = self.censored
+        return self.base[:, None] + self.gram(a[c] ** 2 - (w[c] ** 2)[:, None], c)
 
     def times(self, M, J):
         """(M Jᵀ)ᵀ = J M (M symmetric), rows (n_b, m), for vertex tangents J (n_b, m)."""
@@ -167,8 +194,25 @@ def make_problem(
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     frames = prepare(scene, mode, dtype, gbufs, keep)
     weights = [jnp.asarray(np.sqrt(w), dtype) for w in weights]
-    pairs = [None if c.corners is None else Pairs.of(c) for c in frames.chunks]
+    pairs = _pairs(frames, keep, weights, censored)
     return Problem(frames, observed, censored, weights, pixels, pairs)
+
+
+def _pairs(frames: Frames, keep, weights, censored) -> list[Pairs | None]:
+    """Each chunk's `Pairs` (vertex mode) or None (fragment mode).  A chunk's pixels are
+    consecutive in the views' order."""
+    w = np.concatenate([np.full(int(k.sum()), float(x)) for k, x in zip(keep, weights)])
+    cens = np.concatenate([np.asarray(c).any(axis=1) for c in censored])
+    found, start = [], 0
+    for chunk in frames.chunks:
+        if chunk.corners is None:
+            found.append(None)
+            start += chunk.positions[0].shape[0]
+            continue
+        k = chunk.weights[0].shape[0]
+        found.append(Pairs.of(chunk, w[start : start + k], cens[start : start + k]))
+        start += k
+    return found
 
 
 def split_views(problem: Problem, r) -> list[np.ndarray]:
@@ -299,7 +343,12 @@ class Residuals(eqx.Module):
             rk = jnp.stack([x[start : start + k] for x in r], axis=1)
             # Fragment: the points are the pixels; vertex: back to the vertices through Wᵀ.
             back = ak * rk if pairs is None else pairs.transpose(ak * rk, m)
-            M = None if pairs is None else pairs.gram(ak * ak)
+            if pairs is None:
+                M = None
+            elif self.loss == "linear":
+                M = pairs.linear_gram(ak, joined[2][start : start + k])
+            else:
+                M = pairs.gram(ak * ak)
             for c in range(3):
                 # The parameters of each block that reach channel c, with their tangents
                 # (n_b, m) there: a colour reaches only its own channel.

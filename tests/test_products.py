@@ -1,0 +1,63 @@
+"""The Gauss-Newton products of a fit (`Residuals.gauss_newton`: JᵀJ, Jᵀr, r), which
+never form a per-pixel Jacobian, against the Jacobian itself (jax.jacfwd of the
+residuals), in both shading modes, with censoring, robust losses and several chunks."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import data_synth
+import fitters
+import invlight
+
+
+def _case(preset, shading, clipped=None, subsample=1.0, loss="linear"):
+    s = data_synth.make(preset, views=2, size=(28, 28), seed=1, shading=shading)
+    scene, images = s.scene, s.images
+    if clipped:
+        # Integer files, whose pixels at 1 are censored (HDR scenes included): observed
+        # images scaled by `clipped` and clipped, so that the prediction passes some
+        # censored pixels (derivative 0 there) and not others.
+        views = [dataclasses.replace(v, image=f"view{i}.png") for i, v in enumerate(scene.views)]
+        scene = scene.replace(views=tuple(views))
+        images = [np.minimum(im * clipped, 1.0) for im in images]
+    problem = fitters.make_problem(scene, images, invlight.gbuffers(scene), subsample=subsample)
+    params = fitters.free_parameters(s.scene)
+    values = jnp.asarray([p.get(s.truth) for p in params]) * 1.03
+    return fitters.Residuals(scene, tuple(params), loss), values, problem
+
+
+CASES = [
+    ("spot_sphere", "fragment", None, 1.0, "linear"),
+    ("spot_sphere", "vertex", None, 1.0, "linear"),
+    ("spot_sphere", "vertex", None, 0.5, "huber"),
+    ("spot_sphere", "vertex", 1.3, 1.0, "linear"),
+    ("spot_sphere", "fragment", 1.3, 1.0, "linear"),
+    ("vertex_gl", "vertex", 1.6, 1.0, "linear"),
+    ("vertex_gl", "vertex", 1.6, 1.0, "cauchy"),
+    ("extremes", "fragment", 1.3, 1.0, "linear"),
+    ("orthographic", "vertex", None, 1.0, "huber"),
+]
+
+
+@pytest.mark.parametrize("preset, shading, clipped, subsample, loss", CASES)
+def test_products_equal_the_jacobians(preset, shading, clipped, subsample, loss):
+    with jax.enable_x64(True):
+        residuals, values, problem = _case(preset, shading, clipped, subsample, loss)
+        G, g, r = jax.jit(residuals.gauss_newton)(values, problem)
+        J = jax.jacfwd(residuals)(values, problem)
+        r0 = residuals(values, problem)
+    if clipped:
+        # Censored pixels both passed (r = 0: derivative 0, or 1/2 at a tie) and not.
+        cens = np.concatenate([np.asarray(c) for c in problem.censored])
+        passed = cens & (np.asarray(r0).reshape(-1, 3) == 0)
+        assert cens.any()
+        if not residuals.scene.light_model.clamp:  # (GL's clamp keeps predictions <= 1)
+            assert passed.any() and (cens & ~passed).any()
+    scale = np.abs(J.T @ J).max()
+    np.testing.assert_allclose(r, r0, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(G, J.T @ J, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(g, J.T @ r0, rtol=0, atol=1e-12 * np.sqrt(scale) * np.abs(r0).max())
