@@ -30,6 +30,7 @@ outlier test: the median ignores the bad views).  Everything here is NumPy.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -318,16 +319,18 @@ def assess_problem(scene, problem, r, n_params: int = 0) -> Assessment:
 
 
 def image_metrics(observed, r, pixel, width: int, height: int) -> dict:
-    """scikit-image's PSNR and SSIM of the fitted view against the observed one (linear
+    """PSNR and scikit-image's SSIM of the fitted view against the observed one (linear
     values, data range 1): PSNR over the fitted pixels, SSIM over the box that holds them
-    (the pixels not fitted equal in both)."""
-    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+    (the pixels not fitted equal in both).  PSNR is 10 log10(1 / mean r²), as
+    skimage.metrics.peak_signal_noise_ratio computes it; that function's module imports
+    scipy.stats (0.3-0.7 s, a tenth of a whole fit), so it is not used."""
+    from skimage.metrics import structural_similarity
 
     if len(pixel) == 0 or not np.all(np.isfinite(r)):
         return {"psnr": None, "ssim": None}
     fitted = observed + r
-    with np.errstate(divide="ignore"):
-        psnr = float(peak_signal_noise_ratio(observed, fitted, data_range=1.0))
+    mse = float(np.mean(np.square(r, dtype=np.float64)))
+    psnr = float("inf") if mse == 0 else 10 * math.log10(1.0 / mse)
     rows, cols = np.divmod(pixel, width)
     box = np.s_[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
     a, b = np.zeros((height, width, 3)), np.zeros((height, width, 3))

@@ -13,6 +13,7 @@ from fitters._quality import (
     ABSOLUTE_FLOOR,
     assess,
     assess_fit,
+    image_metrics,
     noise_floor,
     quantisation_floor,
     view_residuals,
@@ -143,6 +144,27 @@ def test_censored_zeros_do_not_shrink_the_noise_estimate():
     a = assess(r, [1e-3] * 3, _names(3), pixels=px, widths=[W] * 3)
     assert a.fit_quality["verdict"] == "good"
     assert a.views[0]["local_sigma"] == pytest.approx(0.01, rel=0.15)
+
+
+def test_image_metrics_are_scikit_images():
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+    rng = np.random.default_rng(3)
+    width, height = 20, 16
+    pixel = np.sort(rng.choice(width * height, 150, replace=False))
+    observed = rng.random((150, 3))
+    r = rng.normal(0, 0.02, (150, 3))
+    got = image_metrics(observed, r, pixel, width, height)
+    assert got["psnr"] == pytest.approx(
+        peak_signal_noise_ratio(observed, observed + r, data_range=1.0), rel=1e-12
+    )
+    rows, cols = np.divmod(pixel, width)
+    a, b = np.zeros((height, width, 3)), np.zeros((height, width, 3))
+    a.reshape(-1, 3)[pixel], b.reshape(-1, 3)[pixel] = observed, observed + r
+    box = np.s_[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
+    ssim = structural_similarity(a[box], b[box], data_range=1.0, channel_axis=2)
+    assert got["ssim"] == pytest.approx(ssim, rel=1e-12)
+    assert image_metrics(observed, 0 * r, pixel, width, height)["psnr"] == float("inf")
 
 
 def test_bad_arguments():
