@@ -17,9 +17,10 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+
+from ._programs import program
 
 __all__ = [
     "Analysis",
@@ -132,14 +133,14 @@ def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
     return fit + 2 * n, fit + n * math.log(m)
 
 
-@eqx.filter_jit
+@program
 def value_gram(residuals, values, problem, smoothing):
     """(JᵀJ, Jᵀr, r) of `residuals` (a Residuals) at `values`, with the spot's edge
     smoothed by `smoothing` (degrees; 0 is GL's exact edge): `Residuals.gauss_newton`."""
     return residuals.gauss_newton(values, problem, smoothing)
 
 
-@eqx.filter_jit
+@program
 def value_rss(residuals, values, problem):
     """The sum of squared residuals at `values` (GL's exact edge)."""
     r = residuals(values, problem, None)

@@ -97,7 +97,7 @@ def fit(
         if settings.levels[0] < 1:
             # Compiled now, so that an interrupted fit can be analysed within a moment.
             v = jnp.zeros(len(params), jnp.float64)
-            value_gram.lower(residuals, v, whole, jnp.asarray(0.0, v.dtype)).compile()
+            value_gram.compiled(residuals, v, whole, jnp.asarray(0.0, v.dtype))
         begin = start(scene, params, residuals, problem(settings.levels[0], jnp.float64))
         if not begin.active:
             raise InvlightError("free: the images determine none of the free parameters")

@@ -89,7 +89,7 @@ class Pairs(eqx.Module):
             (np.repeat(t, 3, axis=1) * m + np.tile(t, (1, 3))).ravel(), return_inverse=True
         )
         dtype = chunk.weights[0].dtype
-        i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
+        i32 = lambda x: _device(x, np.int32)  # noqa: E731
         pixel_pair = pair.reshape(-1, 9)[triangle.ravel()]
         pair_weight = np.repeat(w, 3, axis=1) * np.tile(w, (1, 3))
         base = np.bincount(
@@ -101,8 +101,8 @@ class Pairs(eqx.Module):
             i32(keys // m),
             i32(keys % m),
             i32(pixel_pair),
-            jnp.asarray(pair_weight, dtype),
-            jnp.asarray(base, dtype),
+            _device(pair_weight, dtype),
+            _device(base, dtype),
             i32(np.flatnonzero(censored)),
         )
 
@@ -187,15 +187,21 @@ def make_problem(
         k = rng.random(len(obs)) < subsample if subsample < 1.0 else np.ones(len(obs), bool)
         k &= opaque
         keep.append(k)
-        pixels.append(jnp.asarray(np.asarray(gb.pixel)[k], jnp.int32))
-        observed.append(jnp.asarray(obs[k], dtype))
-        censored.append(jnp.asarray((obs[k] >= 1.0) & clips_at_one(scene, i)))
+        pixels.append(_device(np.asarray(gb.pixel)[k], np.int32))
+        observed.append(_device(obs[k], dtype))
+        censored.append(_device((obs[k] >= 1.0) & clips_at_one(scene, i), bool))
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     frames = prepare(scene, mode, dtype, gbufs, keep)
-    weights = [jnp.asarray(np.sqrt(w), dtype) for w in weights]
+    weights = [_device(np.sqrt(w), dtype) for w in weights]
     pairs = _pairs(frames, keep, weights, censored)
     return Problem(frames, observed, censored, weights, pixels, pairs)
+
+
+def _device(x, dtype) -> jax.Array:
+    """`x` converted by NumPy, then put on the device (a conversion there would compile a
+    small program per shape: ~10 ms each)."""
+    return jax.device_put(np.asarray(x, jax.dtypes.canonicalize_dtype(dtype)))
 
 
 def _pairs(frames: Frames, keep, weights, censored) -> list[Pairs | None]:
@@ -304,6 +310,16 @@ class Residuals(eqx.Module):
             loss=self.loss,
             loss_scale=self.loss_scale,
         )
+
+    def key(self) -> str:
+        """What a trace of this residual depends on besides its arguments' arrays (a
+        compiled program's key, `fitters._programs`): the records' values (what is not
+        free is concrete in the program), the free parameters and the loss."""
+        records = (self.scene.material, tuple(self.scene.lights), self.scene.light_model)
+        leaves, treedef = jax.tree.flatten(records)
+        values = [np.asarray(x).tolist() for x in leaves]
+        names = [p.name for p in self.params]
+        return f"{treedef} {values} {names} {self.loss} {self.loss_scale!r}"
 
     def gauss_newton(self, values, problem: Problem, spot_smoothing=None):
         """(JᵀJ, Jᵀr, r) at `values`, J the Jacobian of the residuals in the values.

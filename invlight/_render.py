@@ -175,15 +175,17 @@ def _chunk(scene, members, mode, dtype) -> Chunk:
     ortho = [is_orthographic(scene.views[i].projection) for i, _, _ in members]
 
     def rows(x, kind=dtype):  # (M, 3) parts -> a tuple of three (M,) arrays
-        x = np.concatenate(x)
-        return tuple(jnp.asarray(np.ascontiguousarray(x[:, j]), kind) for j in range(3))
+        # Converted by NumPy and put on the device as they are: a conversion on the device
+        # would compile a small program per shape.
+        x = np.asarray(np.concatenate(x), jax.dtypes.canonicalize_dtype(kind))
+        return tuple(jax.device_put(np.ascontiguousarray(x[:, j])) for j in range(3))
 
     P, n = rows([p[0] for p in parts]), rows([p[1] for p in parts])
     eye = rows([p[2] for p in parts]) if rigid else None
     if all(ortho) or not any(ortho):
         orthographic = bool(ortho[0])
     else:
-        orthographic = jnp.asarray(
+        orthographic = jax.device_put(
             np.concatenate([np.full(len(p[0]), o) for p, o in zip(parts, ortho)])
         )
     frame = _IDENTITY if rigid else _static(scene.views[members[0][0]].view)
