@@ -20,6 +20,7 @@ from invlight import (
     InvlightError,
     blend,
     prepare,
+    shade_basis,
     shade_frames_soa,
     shade_points,
 )
@@ -54,10 +55,11 @@ class Problem(eqx.Module):
 
 class Pairs(eqx.Module):
     """The interpolation W (pixels x vertices) of a vertex-mode chunk, laid out for the
-    Gauss-Newton products in vertex space: the vertex pairs (a, b) that its pixels blend
-    (the corner pairs of each covered triangle, in ascending order of a), and each
-    pixel's nine corner pairs (j1, j2) as indices into them, with weights w_kj1 w_kj2:
-    the sparsity of M = Wᵀ diag(d) W.
+    Gauss-Newton products in vertex space: the vertex pairs (a, b), a <= b, that its
+    pixels blend (the corner pairs of each covered triangle, in ascending order of a),
+    and each pixel's nine corner pairs (j1, j2) as indices into them (both orders of two
+    corners to the one pair), with weights w_kj1 w_kj2: the sparsity of the symmetric
+    M = Wᵀ diag(d) W, whose entry for a pair a < b is kept as M_ab + M_ba.
 
     `base` is M for d = the squared view weights, which it is for the linear loss but at
     censored pixels (the clipped ones, `censored`: a fixed, usually small set), so that a
@@ -67,7 +69,7 @@ class Pairs(eqx.Module):
     corners: tuple[jax.Array, jax.Array, jax.Array]  # (K,) vertex indices each
     weights: tuple[jax.Array, jax.Array, jax.Array]  # (K,) barycentrics each
     a: jax.Array  # (P,) the pairs' first vertices, ascending
-    b: jax.Array  # (P,)
+    b: jax.Array  # (P,) their second, b >= a
     pair: jax.Array  # (K, 9) each pixel's corner pairs, indices into (a, b)
     pair_weight: jax.Array  # (K, 9)
     base: jax.Array  # (P,): M for d = the squared view weights
@@ -85,8 +87,10 @@ class Pairs(eqx.Module):
             (corners[:, 0] * m + corners[:, 1]) * m + corners[:, 2], return_inverse=True
         )
         t = np.stack([triangles // (m * m), (triangles // m) % m, triangles % m], axis=1)
+        first, second = np.repeat(t, 3, axis=1), np.tile(t, (1, 3))  # the 9 corner pairs
         keys, pair = np.unique(
-            (np.repeat(t, 3, axis=1) * m + np.tile(t, (1, 3))).ravel(), return_inverse=True
+            (np.minimum(first, second) * m + np.maximum(first, second)).ravel(),
+            return_inverse=True,
         )
         dtype = chunk.weights[0].dtype
         i32 = lambda x: _device(x, np.int32)  # noqa: E731
@@ -130,10 +134,14 @@ class Pairs(eqx.Module):
         c = self.censored
         return self.base[:, None] + self.gram(a[c] ** 2 - (w[c] ** 2)[:, None], c)
 
-    def times(self, M, J):
-        """(M Jᵀ)ᵀ = J M (M symmetric), rows (n_b, m), for vertex tangents J (n_b, m)."""
-        rows = J[:, self.b] * M[None, :]  # (n_b, P)
-        return jax.ops.segment_sum(rows.T, self.a, J.shape[1], indices_are_sorted=True).T
+    def quadratic(self, M, J):
+        """J M Jᵀ (n_b, n_b) for vertex tangents J (n_b, m) and M's entries (P,): H + Hᵀ
+        with H = sum over the pairs of (M_ab / 2) J[:, a] J[:, b]ᵀ (each pair once, a <= b:
+        half the gathers of both orders, which cost most here)."""
+        rows = J[:, self.b] * (M / 2)[None, :]  # (n_b, P)
+        Y = jax.ops.segment_sum(rows.T, self.a, J.shape[1], indices_are_sorted=True)
+        H = J @ Y
+        return H + H.T
 
 
 _INTEGER_FILES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -196,6 +204,11 @@ def make_problem(
     weights = [_device(np.sqrt(w), dtype) for w in weights]
     pairs = _pairs(frames, keep, weights, censored)
     return Problem(frames, observed, censored, weights, pixels, pairs)
+
+
+def _take(x, index):
+    # The indices are in range by construction: no clamping.
+    return x.at[index].get(mode="promise_in_bounds")
 
 
 def _device(x, dtype) -> jax.Array:
@@ -336,7 +349,10 @@ class Residuals(eqx.Module):
         n = len(self.params)
         point_tangents, blocks = [], []
         for b, channels in jacobian_blocks(self.params):
-            points, tangents = _point_rows(self, values, problem, spot_smoothing, b)
+            if channels[0] is None:  # the rest: forward mode through the lighting
+                points, tangents = _point_rows(self, values, problem, spot_smoothing, b)
+            else:  # the colours: from the basis images
+                points, tangents = _colour_rows(self, values, problem, spot_smoothing, b, channels)
             point_tangents.append(tangents)
             blocks.append((b, channels))
         # The pixels: per chunk, per channel; r and its derivative a, elementwise.
@@ -355,38 +371,92 @@ class Residuals(eqx.Module):
         for i, (chunk, pairs) in enumerate(zip(problem.frames.chunks, problem.pairs)):
             m = chunk.positions[0].shape[0]  # points
             k = m if pairs is None else chunk.weights[0].shape[0]  # pixels
-            ak = jnp.stack([x[start : start + k] for x in a], axis=1)  # (k, 3)
-            rk = jnp.stack([x[start : start + k] for x in r], axis=1)
-            # Fragment: the points are the pixels; vertex: back to the vertices through Wᵀ.
-            back = ak * rk if pairs is None else pairs.transpose(ak * rk, m)
-            if pairs is None:
-                M = None
-            elif self.loss == "linear":
-                M = pairs.linear_gram(ak, joined[2][start : start + k])
-            else:
-                M = pairs.gram(ak * ak)
-            for c in range(3):
-                # The parameters of each block that reach channel c, with their tangents
-                # (n_b, m) there: a colour reaches only its own channel.
-                here = []
-                for (b, channels), t in zip(blocks, point_tangents):
-                    rows = [j for j, ch in enumerate(channels) if ch in (None, c)]
-                    if rows:
-                        J = t[i][c] if len(rows) == len(b) else t[i][c][jnp.array(rows)]
-                        here.append((jnp.array([b[j] for j in rows]), J))
-                if pairs is None:
-                    weighted = [J * (ak[:, c] * ak[:, c])[None, :] for _, J in here]
+            ak = [x[start : start + k] for x in a]
+            rk = [x[start : start + k] for x in r]
+            if pairs is not None:  # vertex: back to the vertices through Wᵀ
+                a3 = jnp.stack(ak, axis=1)  # (k, 3)
+                back = pairs.transpose(a3 * jnp.stack(rk, axis=1), m)
+                if self.loss == "linear":
+                    M = pairs.linear_gram(a3, joined[2][start : start + k])
                 else:
-                    weighted = [pairs.times(M[:, c], J) for _, J in here]
-                for x, (bi, Ji) in enumerate(here):
-                    g = g.at[bi].add(Ji @ back[:, c])
-                    for (bj, _), Wj in list(zip(here, weighted))[x:]:
-                        Gij = Ji @ Wj.T
-                        G = G.at[bi[:, None], bj[None, :]].add(Gij)
-                        if bj is not bi:
-                            G = G.at[bj[:, None], bi[None, :]].add(Gij.T)
+                    M = pairs.gram(a3 * a3)
+            # Per channel, the tangents (n_c, m) of the parameters that reach it (a colour
+            # reaches only its own), one array each: one product each for G and g.
+            index, J = [], []
+            for c in range(3):
+                here, rows = [], []
+                for (b, channels), t in zip(blocks, point_tangents):
+                    reach = _reaching(channels, c)
+                    if reach:
+                        here += [b[j] for j in reach]
+                        rows.append(t[i][c])
+                index.append(np.array(here))
+                J.append(rows[0] if len(rows) == 1 else jnp.concatenate(rows))
+            if pairs is None:  # fragment: the points are the pixels
+                products = []
+                for c in range(3):
+                    A = J[c] * ak[c][None, :]
+                    products.append((A @ A.T, A @ (ak[c] * rk[c])))
+            else:
+                products = [
+                    (pairs.quadratic(M[:, c], Jc), Jc @ back[:, c]) for c, Jc in enumerate(J)
+                ]
+            for idx, (Gc, gc) in zip(index, products):
+                G = G.at[idx[:, None], idx[None, :]].add(Gc)
+                g = g.at[idx].add(gc)
             start += k
         return G, g, _interleave(r)
+
+
+def _reaching(channels, c: int) -> list[int]:
+    """The members of a Jacobian block that reach channel c (None: every channel)."""
+    return [j for j, ch in enumerate(channels) if ch in (None, c)]
+
+
+def _colour_rows(res: Residuals, values, problem: Problem, spot_smoothing, block, channels):
+    """`_point_rows` for the colours `block`, from the basis images: per chunk, the point
+    colours and, per channel c, the tangents (n_c, M) of the block's members that reach
+    it.  The colours enter only through the basis' constant and colours (3 and T x 3
+    scalars, differentiated in forward mode); the factors are computed once."""
+    n = values.shape[0]
+
+    def basis(yb):
+        ys = [values[k] for k in range(n)]
+        for j, k in enumerate(block):
+            ys[k] = yb[j]
+        m, ls, lm = records(res.scene, list(res.params), ys)
+        return [shade_basis(m, ls, lm, c, spot_smoothing) for c in problem.frames.chunks]
+
+    eye = jnp.eye(len(block), dtype=values.dtype)
+    push = lambda t: jax.jvp(basis, (values[jnp.array(block)],), (t,))  # noqa: E731
+    primal, tangent = jax.vmap(push, out_axes=(None, 0))(eye)
+    clamp = res.scene.light_model.clamp
+    points, tangents = [], []
+    for chunk, (constant, colours, factors), (dconstant, dcolours, _) in zip(
+        problem.frames.chunks, primal, tangent
+    ):
+        size = chunk.positions[0].shape[0]
+        point_channels, chunk_rows = [], []
+        for c in range(3):
+            value = constant[c]
+            for t, f in enumerate(factors):
+                value = value + f * colours[t, c]
+            rows = jnp.array(_reaching(channels, c))
+            d = dconstant[rows, c][:, None]
+            for t, f in enumerate(factors):
+                d = d + f[None, :] * dcolours[rows, t, c][:, None]
+            if clamp:  # GL's clamp, and its derivative (0 outside, 1/2 on the edge)
+                value, slope = jax.jvp(_clamp, (value,), (jnp.ones_like(value),))
+                d = d * slope[None, :]
+            point_channels.append(jnp.broadcast_to(value, (size,)))
+            chunk_rows.append(jnp.broadcast_to(d, (len(rows), size)))
+        points.append(tuple(point_channels))
+        tangents.append(chunk_rows)
+    return points, tangents
+
+
+def _clamp(x):
+    return jnp.minimum(jnp.maximum(x, 0), 1)
 
 
 def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, block):

@@ -25,6 +25,7 @@ from ._render import blend as blend
 from ._render import gbuffers as gbuffers
 from ._render import prepare as prepare
 from ._render import render as render
+from ._render import shade_basis as shade_basis
 from ._render import shade_frames as shade_frames
 from ._render import shade_frames_soa as shade_frames_soa
 from ._render import shade_points as shade_points
@@ -39,6 +40,7 @@ from ._scene import save_scene as save_scene
 from ._scene import scene_file as scene_file
 from ._scene import scene_to_dict as scene_to_dict
 from ._shade import shade as shade
+from ._shade import shade_basis_soa as shade_basis_soa
 from ._shade import shade_soa as shade_soa
 
 __version__ = importlib.metadata.version("invlight")

@@ -36,12 +36,13 @@ from ._camera import is_orthographic
 from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
 from ._scene import SHADINGS
-from ._shade import _interleave, shade_soa
+from ._shade import _interleave, shade_basis_soa, shade_soa
 
 __all__ = [
     "Chunk",
     "Frames",
     "blend",
+    "shade_basis",
     "shade_points",
     "gbuffers",
     "light_to_eye",
@@ -205,8 +206,18 @@ def _take(values, index):
 def shade_points(material, lights, light_model, chunk: Chunk, spot_smoothing=None):
     """The colours of the chunk's points (its pixels in fragment mode, its vertices in
     vertex mode) as three (M,) channels; `lights` in world space."""
+    return _on_chunk(shade_soa, material, lights, light_model, chunk, spot_smoothing)
+
+
+def shade_basis(material, lights, light_model, chunk: Chunk, spot_smoothing=None):
+    """`shade_points` split into what the colours multiply, (constant (3,), colours
+    (T, 3), T factors (M,)): see `shade_basis_soa`."""
+    return _on_chunk(shade_basis_soa, material, lights, light_model, chunk, spot_smoothing)
+
+
+def _on_chunk(kernel, material, lights, light_model, chunk: Chunk, spot_smoothing):
     moved = lights if chunk.frame == _IDENTITY else [light_to_eye(li, chunk.frame) for li in lights]
-    return shade_soa(
+    return kernel(
         chunk.positions,
         chunk.normals,
         material,

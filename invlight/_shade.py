@@ -33,7 +33,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from ._records import Light, LightModel, Material, is_concrete
 
-__all__ = ["shade", "shade_soa"]
+__all__ = ["shade", "shade_basis_soa", "shade_soa"]
 
 
 def _is_zero(x) -> bool:
@@ -288,6 +288,29 @@ def _blocked(fn, arrays, size: int, width: int = 1):
     return jax.lax.fori_loop(0, blocks, body, out)
 
 
+def _soa_inputs(P, n, eye, orthographic, dtype):
+    """(dtype, the (N,) input arrays, whether `orthographic` is per point, N) of the
+    structure-of-arrays kernels; `_unpack` takes a block of those arrays apart again."""
+    if dtype is None:
+        dtype = jnp.result_type(*P)
+        if not jnp.issubdtype(dtype, jnp.floating):
+            dtype = jnp.result_type(float)
+    vectors = [P, n] + ([] if eye is None else [eye])
+    shape = jnp.broadcast_shapes(*(jnp.shape(x) for v in vectors for x in v))
+    if len(shape) != 1:
+        raise ValueError(f"`shade_soa` takes (N,) components; got shape {shape}")
+    arrays = [jnp.broadcast_to(jnp.asarray(x, dtype), shape) for v in vectors for x in v]
+    per_point = not isinstance(orthographic, (bool, np.bool_))
+    if per_point:
+        arrays.append(jnp.broadcast_to(jnp.asarray(orthographic), shape))
+    return dtype, arrays, per_point, shape[0]
+
+
+def _unpack(xs, eye, orthographic, per_point):
+    """(P, n, E or None, orthographic) of a block of `_soa_inputs`' arrays."""
+    return xs[0:3], xs[3:6], None if eye is None else xs[6:9], xs[-1] if per_point else orthographic
+
+
 def shade_soa(
     P,
     n,
@@ -307,36 +330,54 @@ def shade_soa(
     components.  Everything else is as for `shade`.  More than `BLOCK` points are shaded
     a block at a time.
     """
-    if dtype is None:
-        dtype = jnp.result_type(*P)
-        if not jnp.issubdtype(dtype, jnp.floating):
-            dtype = jnp.result_type(float)
-    vectors = [P, n] + ([] if eye is None else [eye])
-    shape = jnp.broadcast_shapes(*(jnp.shape(x) for v in vectors for x in v))
-    if len(shape) != 1:
-        raise ValueError(f"`shade_soa` takes (N,) components; got shape {shape}")
-    arrays = [jnp.broadcast_to(jnp.asarray(x, dtype), shape) for v in vectors for x in v]
-    per_point = not isinstance(orthographic, (bool, np.bool_))
-    if per_point:
-        arrays.append(jnp.broadcast_to(jnp.asarray(orthographic), shape))
+    dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
 
     def block(*xs):
-        P, n = xs[0:3], xs[3:6]
-        E = None if eye is None else xs[6:9]
+        P, n, E, ortho = _unpack(xs, eye, orthographic, per_point)
         return _shade_points(
-            P,
-            n,
-            E,
-            xs[-1] if per_point else orthographic,
-            material,
-            lights,
-            light_model,
-            dtype,
-            spot_smoothing,
-            xs[0].shape,
+            P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing, xs[0].shape
         )
 
-    return _blocked(block, arrays, shape[0])
+    return _blocked(block, arrays, size)
+
+
+def shade_basis_soa(
+    P,
+    n,
+    material: Material,
+    lights: Sequence[Light],
+    light_model: LightModel = LightModel(),
+    *,
+    orthographic=False,
+    spot_smoothing=None,
+    eye=None,
+    dtype=None,
+):
+    """The colour `shade_soa` gives, split into what the colours multiply:
+    (constant (3,), colours (T, 3), factors: T arrays (N,)) with each channel k
+
+        c_k = constant_k + sum_t factors[t] colours[t, k]    (then clamped, if GL clamps)
+
+    `colours` are products of a material and a light colour, `constant` the emission and
+    the ambient terms no factor scales; neither depends on the points, and the colours
+    enter nowhere else: the basis images of the colours' Jacobian, from one pass.
+    Arguments as for `shade_soa`."""
+    dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
+
+    def terms(*xs):
+        P, n, E, ortho = _unpack(xs, eye, orthographic, per_point)
+        return _terms(P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing)
+
+    # The constant and colours from one point (they do not depend on it).
+    constant, scaled = terms(*(x[:1] for x in arrays))
+    colours = jnp.reshape(jnp.asarray([col for _, col in scaled], dtype), (-1, 3))
+
+    def block(*xs):
+        _, scaled = terms(*xs)
+        return tuple(jnp.broadcast_to(f, xs[0].shape) for f, _ in scaled)
+
+    factors = tuple(_blocked(block, arrays, size)) if scaled else ()
+    return jnp.broadcast_to(jnp.asarray(constant, dtype), (3,)), colours, factors
 
 
 def _shade_points(
