@@ -39,35 +39,55 @@ _SOURCES = ("invlight", "fitters")
 
 
 class Program:
-    """`fn(residuals, *args)` compiled per structure: `residuals` a `Residuals` (static:
-    described by `Residuals.key`), `args` pytrees whose arrays are the program's inputs.
-    Calls with the structure of an earlier call run its compiled program."""
+    """`fn(residuals, *args)` compiled per structure: `residuals` static, described by its
+    `key()` (a `Residuals`, or a solver: `HessianForm`), `args` pytrees whose arrays are
+    the program's inputs.  Calls with the structure of an earlier call run its compiled
+    program."""
 
-    def __init__(self, fn):
+    def __init__(self, fn, like: int | None = None):
         self.fn = fn
+        self.like = like
         self.name = fn.__name__
         self._compiled: OrderedDict = OrderedDict()  # key -> compiled, the 64 newest
+        self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, compiled)
         functools.update_wrapper(self, fn)
 
     def __call__(self, residuals, *args):
         leaves, compiled = self.compiled(residuals, *args)
-        return compiled(*leaves)
+        out = compiled(*leaves)
+        if self.like is None:
+            return out
+        return jax.tree.unflatten(jax.tree.structure(args[self.like]), out)
 
     def compiled(self, residuals, *args):
-        """(the arrays of `args`, the program that takes them), built on first use."""
-        dynamic, static = eqx.partition(args, eqx.is_array)
-        leaves, treedef = jax.tree.flatten(dynamic)
-        key = self.key(residuals, static, treedef, leaves)
-        found = self._compiled.get(key)
+        """(the arrays of `args`, the program that takes them), built on first use.  The
+        program of an earlier call is found by its residual object (kept alive with the
+        entry, so that its id stays its own), the arguments' structure, their non-array
+        leaves and the arrays' shapes and dtypes: no hashing of descriptions per call."""
+        flat, treedef = jax.tree.flatten(args)
+        is_array = [eqx.is_array(x) for x in flat]
+        leaves = [x for x, a in zip(flat, is_array) if a]
+        fast = (
+            id(residuals),
+            treedef,
+            tuple(is_array),
+            tuple(x for x, a in zip(flat, is_array) if not a),
+            tuple((x.shape, x.dtype) for x in leaves),
+            jax.config.jax_enable_x64,
+        )
+        found = self._recent.get(fast)
         if found is None:
-            exported = self._exported(key, residuals, static, treedef, leaves)
-            found = jax.jit(exported.call).lower(*leaves).compile()
-            self._compiled[key] = found
-            while len(self._compiled) > 64:
-                self._compiled.popitem(last=False)
-        else:
-            self._compiled.move_to_end(key)
-        return leaves, found
+            dynamic, static = eqx.partition(args, eqx.is_array)
+            d_treedef = jax.tree.structure(dynamic)
+            key = self.key(residuals, static, d_treedef, leaves)
+            compiled = self._compiled.get(key)
+            if compiled is None:
+                exported = self._exported(key, residuals, static, d_treedef, leaves)
+                compiled = jax.jit(exported.call).lower(*leaves).compile()
+            found = (residuals, compiled)
+            _put(self._compiled, key, compiled)
+            _put(self._recent, fast, found)
+        return leaves, found[1]
 
     def key(self, residuals, static, treedef, leaves) -> str:
         s_leaves, s_treedef = jax.tree.flatten(static, is_leaf=lambda x: x is None)
@@ -94,7 +114,10 @@ class Program:
                 print(f"warning: {path}: unreadable ({e}); removed, tracing anew", file=sys.stderr)
 
         def flat(*xs):
-            return self.fn(residuals, *eqx.combine(jax.tree.unflatten(treedef, xs), static))
+            out = self.fn(residuals, *eqx.combine(jax.tree.unflatten(treedef, xs), static))
+            # An output of `args[like]`'s structure leaves as its arrays (a serialized
+            # program holds only plain containers), rebuilt by `__call__`.
+            return out if self.like is None else jax.tree.leaves(out)
 
         shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
         exported = jax.export.export(jax.jit(flat))(*shapes)
@@ -103,9 +126,19 @@ class Program:
         return exported
 
 
-def program(fn) -> Program:
-    """The decorator: `fn` as a `Program`."""
-    return Program(fn)
+def _put(cache: OrderedDict, key, value, size: int = 64) -> None:
+    cache[key] = value
+    cache.move_to_end(key)
+    while len(cache) > size:
+        cache.popitem(last=False)
+
+
+def program(fn=None, *, like: int | None = None):
+    """The decorator: `fn` as a `Program`; `like=i`: it returns a pytree of the structure
+    of its argument i after the first (a solver's state)."""
+    if fn is None:
+        return lambda f: Program(f, like)
+    return Program(fn, like)
 
 
 def _folder() -> Path | None:

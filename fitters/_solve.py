@@ -35,6 +35,7 @@ import optimistix as optx
 from ._analysis import value_gram
 from ._params import Parameter, records
 from ._problem import Residuals, residuals
+from ._programs import program
 from ._result import Status
 from ._solvers import HessianForm, make_solver
 
@@ -287,7 +288,7 @@ def _init(solver: HessianForm, y):
     return _cast_floats(solver.init(y), y.dtype)
 
 
-@eqx.filter_jit
+@program(like=0)
 def _advance(solver: HessianForm, state, f, grad, hessian):
     return _cast_floats(solver.advance(state, f, grad, hessian), state.y.dtype)
 

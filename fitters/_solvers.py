@@ -47,15 +47,15 @@ def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2
             # Damping λ = 1/100 of JᵀJ's unit diagonal at first (the fit scales J's columns
             # to unit norm), not optimistix's 1: 10 steps instead of 16 on spot_sphere.
             initial_step_size=100,
+            name=name,
         )
     if name == "dogleg":
         return HessianForm(
-            rtol, atol, optx.DoglegDescent(lx.Cholesky()), optx.ClassicalTrustRegion()
+            rtol, atol, optx.DoglegDescent(lx.Cholesky()), optx.ClassicalTrustRegion(), name=name
         )
     if name == "gn":
-        return HessianForm(
-            rtol, atol, optx.NewtonDescent(linear_solver=lx.Cholesky()), optx.LearningRate(1.0)
-        )
+        descent = optx.NewtonDescent(linear_solver=lx.Cholesky())
+        return HessianForm(rtol, atol, descent, optx.LearningRate(1.0), name=name)
     if name == "bfgs":
         return optx.BFGS(rtol, atol)
     if name == "adam":
@@ -124,6 +124,12 @@ class HessianForm(eqx.Module):
     search: optx.AbstractSearch
     norm: Callable = optx.max_norm
     initial_step_size: float | None = None
+    name: str = eqx.field(static=True, default="")  # SOLVERS' name: what `key` says
+
+    def key(self) -> str:
+        """What a compiled step depends on beyond its arguments (`fitters._programs`): the
+        solver (its descent and search are `make_solver`'s for the name) and its settings."""
+        return f"{self.name} {self.rtol!r} {self.atol!r} {self.initial_step_size!r}"
 
     def init(self, y) -> _State:
         """The state before the first trial, which is y itself."""

@@ -1,0 +1,106 @@
+"""Compiled programs kept across processes (`fitters._programs`): traced once per
+structure, loaded after, told apart by everything the trace depends on."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import data_synth
+import fitters
+import invlight
+from fitters._analysis import value_gram
+from fitters._programs import Program
+
+
+class Static:
+    """A static first argument, as a Residuals is: described by its key."""
+
+    def __init__(self, scale):
+        self.scale = scale
+
+    def key(self):
+        return f"scale {self.scale!r}"
+
+
+@pytest.fixture
+def cache(tmp_path):
+    """JAX's compilation cache in tmp_path for the test (the programs go beside it)."""
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    yield tmp_path / "programs"
+    jax.config.update("jax_compilation_cache_dir", before)
+
+
+def _counting():
+    traces = []
+
+    def scaled_sum(static, x, pair):
+        traces.append(1)
+        return static.scale * jnp.sum(x) + pair[0] * pair[1]
+
+    return traces, scaled_sum
+
+
+def test_traced_once_then_loaded_by_another_program(cache):
+    traces, fn = _counting()
+    x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
+    assert float(Program(fn)(Static(2.0), x, pair)) == 26.0
+    assert len(traces) == 1 and len(list(cache.glob("scaled_sum-*.jaxexport"))) == 1
+    # A new program (as in a new process): loaded, not traced; and the in-process memo.
+    again = Program(fn)
+    assert float(again(Static(2.0), x, pair)) == 26.0
+    assert float(again(Static(2.0), x + 1, pair)) == 36.0
+    assert len(traces) == 1
+    # What the trace depends on tells programs apart: the static key, shapes, dtypes.
+    assert float(again(Static(3.0), x, pair)) == 36.0
+    assert float(again(Static(3.0), jnp.arange(6.0), pair)) == 51.0
+    pair32 = tuple(jnp.asarray(p, jnp.float32) for p in pair)
+    assert float(again(Static(3.0), jnp.arange(6.0, dtype=jnp.float32), pair32)) == 51.0
+    assert len(traces) == 4 and len(list(cache.glob("*.jaxexport"))) == 4
+
+
+def test_an_unreadable_program_is_traced_anew(cache, capfd):
+    traces, fn = _counting()
+    x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
+    Program(fn)(Static(2.0), x, pair)
+    (entry,) = cache.glob("*.jaxexport")
+    entry.write_bytes(b"not a program")
+    assert float(Program(fn)(Static(2.0), x, pair)) == 26.0
+    assert "unreadable" in capfd.readouterr().err and len(traces) == 2
+    assert entry.read_bytes() != b"not a program"  # stored again
+
+
+def test_without_the_cache_nothing_is_written(tmp_path):
+    traces, fn = _counting()
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        assert float(Program(fn)(Static(1.0), jnp.ones(3), (jnp.asarray(1.0),) * 2)) == 4.0
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+    assert len(traces) == 1 and not list(tmp_path.iterdir())
+
+
+def test_the_products_loaded_equal_the_traced(cache):
+    s = data_synth.make("spot_sphere", views=1, size=(24, 24), shading="vertex")
+    with jax.enable_x64(True):
+        problem = fitters.make_problem(s.scene, s.images, invlight.gbuffers(s.scene))
+        params = fitters.free_parameters(s.scene)
+        v = jnp.asarray([p.get(s.scene) for p in params])
+        residuals = fitters.Residuals(s.scene, tuple(params))
+        args = (residuals, v, problem, jnp.asarray(0.0))
+        traced = Program(value_gram.fn)(*args)
+        loaded = Program(value_gram.fn)(*args)
+        direct = jax.jit(residuals.gauss_newton)(v, problem, jnp.asarray(0.0))
+    assert len(list(cache.glob("value_gram-*.jaxexport"))) == 1
+    for a, b, c in zip(traced, loaded, direct):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    # A value that is not free is part of the program, so of its key.
+    light = eqx.tree_at(lambda li: li.spot_exponent, s.scene.lights[0], 3.0)
+    other = s.scene.replace(lights=(light, *s.scene.lights[1:]))
+    assert fitters.Residuals(other, tuple(params)).key() != residuals.key()
