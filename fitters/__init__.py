@@ -19,6 +19,7 @@ from ._many import fit_many as fit_many
 from ._many import set_names as set_names
 from ._many import summary_row as summary_row
 from ._many import write_summary as write_summary
+from ._params import COLOUR_FIELDS as COLOUR_FIELDS
 from ._params import Parameter as Parameter
 from ._params import free_parameters as free_parameters
 from ._params import with_values as with_values
