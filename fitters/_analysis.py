@@ -140,13 +140,6 @@ def value_gram(residuals, values, problem, smoothing):
     return residuals.gauss_newton(values, problem, smoothing)
 
 
-@program
-def value_rss(residuals, values, problem):
-    """The sum of squared residuals at `values` (GL's exact edge)."""
-    r = residuals(values, problem, None)
-    return r @ r
-
-
 def gauge_warning(g: Degeneracy, names, starts, held_now: bool = True) -> str:
     """The warning for gauge g; `starts` are the parameters' scene values."""
     members = ", ".join(names[i] for i in g.members)

@@ -15,7 +15,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from ._analysis import column_norms, find_gauges, gauge_warning, value_gram, value_rss
+from ._analysis import column_norms, find_gauges, gauge_warning, value_gram
 from ._params import COLOUR_FIELDS
 from ._solve import SPOT_SCHEDULE, values_of
 
@@ -37,7 +37,10 @@ def start(scene, params, residuals, problem) -> Start:
     `problem` (float64: the first pixel level)."""
     u = np.array([p.to_unconstrained(p.get(scene)) for p in params])
     v = jnp.asarray(values_of(params, u))
-    G, g, _ = value_gram(residuals, v, problem, jnp.asarray(SPOT_SCHEDULE[0], v.dtype))
+    # A free cutoff is fitted on a smoothed edge first (`_solve`), so it is scaled there.
+    spot = any(p.field == "spot_cutoff" for p in params)
+    smoothing = jnp.asarray(SPOT_SCHEDULE[0] if spot else 0.0, v.dtype)
+    G, g, r = value_gram(residuals, v, problem, smoothing)
     G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
@@ -48,8 +51,14 @@ def start(scene, params, residuals, problem) -> Start:
         # Kept only where it lowers the cost: clamping and censoring make the model only
         # piecewise linear in the colours.
         v_try = best_colours(G, g, np.asarray(v), colours, params)
-        rss = lambda v: float(value_rss(residuals, jnp.asarray(v), problem))  # noqa: E731
-        if rss(v_try) < rss(v):  # (on GL's exact edge)
+        # The costs on GL's exact edge, from the products (not a program of their own:
+        # compiling one cost more than the two evaluations).
+        def rss(v):
+            _, _, r = value_gram(residuals, v, problem, jnp.asarray(0.0, v.dtype))
+            return float(np.sum(np.square(r)))
+
+        exact = rss(v) if spot else float(np.sum(np.square(r)))
+        if rss(jnp.asarray(v_try)) < exact:
             u[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
     # (The colours' columns do not depend on the colours; the others' scales are still
     # close enough to condition the solve.)
