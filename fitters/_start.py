@@ -37,10 +37,7 @@ def start(scene, params, residuals, problem) -> Start:
     `problem` (float64: the first pixel level)."""
     u = np.array([p.to_unconstrained(p.get(scene)) for p in params])
     v = jnp.asarray(values_of(params, u))
-    # A free cutoff is fitted on a smoothed edge first (`_solve`), so it is scaled there.
-    spot = any(p.field == "spot_cutoff" for p in params)
-    smoothing = jnp.asarray(SPOT_SCHEDULE[0] if spot else 0.0, v.dtype)
-    G, g, r = value_gram(residuals, v, problem, smoothing)
+    G, g, _ = value_gram(residuals, v, problem, jnp.asarray(SPOT_SCHEDULE[0], v.dtype))
     G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
@@ -57,8 +54,7 @@ def start(scene, params, residuals, problem) -> Start:
             _, _, r = value_gram(residuals, v, problem, jnp.asarray(0.0, v.dtype))
             return float(np.sum(np.square(r)))
 
-        exact = rss(v) if spot else float(np.sum(np.square(r)))
-        if rss(jnp.asarray(v_try)) < exact:
+        if rss(jnp.asarray(v_try)) < rss(v):
             u[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
     # (The colours' columns do not depend on the colours; the others' scales are still
     # close enough to condition the solve.)

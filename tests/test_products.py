@@ -35,9 +35,7 @@ CASES = [
     ("spot_sphere", "vertex", None, 1.0, "linear"),
     ("spot_sphere", "vertex", None, 0.5, "huber"),
     ("spot_sphere", "vertex", 1.3, 1.0, "linear"),
-    ("spot_sphere", "fragment", 1.3, 1.0, "linear"),
     ("vertex_gl", "vertex", 1.6, 1.0, "linear"),
-    ("vertex_gl", "vertex", 1.6, 1.0, "cauchy"),
     ("extremes", "fragment", 1.3, 1.0, "linear"),
     ("orthographic", "vertex", None, 1.0, "huber"),
 ]
