@@ -418,18 +418,10 @@ def _colour_rows(res: Residuals, values, problem: Problem, spot_smoothing, block
     colours and, per channel c, the tangents (n_c, M) of the block's members that reach
     it.  The colours enter only through the basis' constant and colours (3 and T x 3
     scalars, differentiated in forward mode); the factors are computed once."""
-    n = values.shape[0]
-
-    def basis(yb):
-        ys = [values[k] for k in range(n)]
-        for j, k in enumerate(block):
-            ys[k] = yb[j]
-        m, ls, lm = records(res.scene, list(res.params), ys)
-        return [shade_basis(m, ls, lm, c, spot_smoothing) for c in problem.frames.chunks]
-
-    eye = jnp.eye(len(block), dtype=values.dtype)
-    push = lambda t: jax.jvp(basis, (values[jnp.array(block)],), (t,))  # noqa: E731
-    primal, tangent = jax.vmap(push, out_axes=(None, 0))(eye)
+    chunks = problem.frames.chunks
+    primal, tangent = _block_tangents(
+        res, values, block, lambda *r: [shade_basis(*r, c, spot_smoothing) for c in chunks]
+    )
     clamp = res.scene.light_model.clamp
     points, tangents = [], []
     for chunk, (constant, colours, factors), (dconstant, dcolours, _) in zip(
@@ -462,15 +454,23 @@ def _clamp(x):
 def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, block):
     """(every chunk's point colours, and their tangents for the values `block`: per chunk
     three (len(block), M) channels), in forward mode with the other values constant."""
+    chunks = problem.frames.chunks
+    return _block_tangents(
+        res, values, block, lambda *r: [shade_points(*r, c, spot_smoothing) for c in chunks]
+    )
+
+
+def _block_tangents(res: Residuals, values, block, shade):
+    """(shade(material, lights, light_model) at `values`, and its tangents for each of
+    the values `block`, stacked first), in forward mode with the other values constant."""
     n = values.shape[0]
 
-    def points(yb):
+    def at(yb):
         ys = [values[k] for k in range(n)]
         for j, k in enumerate(block):
             ys[k] = yb[j]
-        m, ls, lm = records(res.scene, list(res.params), ys)
-        return [shade_points(m, ls, lm, c, spot_smoothing) for c in problem.frames.chunks]
+        return shade(*records(res.scene, list(res.params), ys))
 
-    basis = jnp.eye(len(block), dtype=values.dtype)
-    push = lambda t: jax.jvp(points, (values[jnp.array(block)],), (t,))  # noqa: E731
-    return jax.vmap(push, out_axes=(None, 0))(basis)
+    eye = jnp.eye(len(block), dtype=values.dtype)
+    push = lambda t: jax.jvp(at, (values[jnp.array(block)],), (t,))  # noqa: E731
+    return jax.vmap(push, out_axes=(None, 0))(eye)
