@@ -436,7 +436,10 @@ _BY_NAME = {c.name: c for c in CASES}
 # and why.  (Fixed since this matrix was written: the cutoff alone crashed with a
 # TypeError; range-end truths ended at max_steps or, with an absolute cost tolerance,
 # 1e-6 short; the colours' linear start landed on a bound, where the transform is flat;
-# a cone lighting no pixel was analysed on the smoothed edge, and its colour called measured.)
+# a cone lighting no pixel was analysed on the smoothed edge, and its colour called measured;
+# k2 = 50 in float32 ended with k0 at its bound 0 until the products were rewritten (the
+# colours' derivatives from basis images, one product per channel: other float32
+# rounding; which part made the difference was not pinned down).)
 _BUGS: dict[str, dict[tuple[str, str], tuple[str, type | None]]] = {
     "json": {},
     "values": {},
@@ -455,13 +458,6 @@ _bug(
     ["float32"],
     "fitters: float32 creeps towards the range end (the sin transform is flat there) and "
     "stops with shininess 23.976 (truth 24): 1.01e-3 relative, just over float32's 1e-3",
-)
-_bug(
-    "values",
-    "attenuation_k2_50",
-    ["float32"],
-    "fitters: in float32 k0 ends at its bound 0 (truth 0.5) and k1 at 0.749 (truth 0.2), "
-    "reported 'converged': the sqrt transform's flat point at 0 (float64 recovers it)",
 )
 _bug(
     "values",
