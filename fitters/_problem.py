@@ -206,11 +206,6 @@ def make_problem(
     return Problem(frames, observed, censored, weights, pixels, pairs)
 
 
-def _take(x, index):
-    # The indices are in range by construction: no clamping.
-    return x.at[index].get(mode="promise_in_bounds")
-
-
 def _device(x, dtype) -> jax.Array:
     """`x` converted by NumPy, then put on the device (a conversion there would compile a
     small program per shape: ~10 ms each)."""
