@@ -49,7 +49,7 @@ class Program:
         self.like = like
         self.name = fn.__name__
         self._compiled: OrderedDict = OrderedDict()  # key -> compiled, the 64 newest
-        self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, compiled)
+        self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, compiled), 8
         functools.update_wrapper(self, fn)
 
     def __call__(self, residuals, *args):
@@ -86,7 +86,7 @@ class Program:
                 compiled = jax.jit(exported.call).lower(*leaves).compile()
             found = (residuals, compiled)
             _put(self._compiled, key, compiled)
-            _put(self._recent, fast, found)
+            _put(self._recent, fast, found, size=8)  # (each holds its residual, a scene)
         return leaves, found[1]
 
     def key(self, residuals, static, treedef, leaves) -> str:
