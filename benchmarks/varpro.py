@@ -51,13 +51,14 @@ def _damped(H, g, lam):
     return np.linalg.solve(H + lam * D, -g)
 
 
-def lm(products, v, _, error, max_steps=100):
-    """Plain Levenberg-Marquardt on every free scalar."""
-    G, g, cost = products(v)
+def _levenberg(start, propose, products, error, max_steps=100):
+    """The damping loop both methods share: from `start` = (v, (G, g, cost)), try
+    `propose(v, G, g, lam)` = (trial, its (G, g, cost)); accept a lower cost and relax the
+    damping, else raise it; stop when an accepted step gains less than RTOL."""
+    v, (G, g, cost) = start
     lam, history = 1e-2, []
     for step in range(max_steps):
-        trial = v + _damped(G, g, lam)
-        Gt, gt, ct = products(trial)
+        trial, (Gt, gt, ct) = propose(v, G, g, lam)
         if ct < cost:
             done = cost - ct <= RTOL * cost
             v, G, g, cost, lam = trial, Gt, gt, ct, lam / 3
@@ -69,7 +70,17 @@ def lm(products, v, _, error, max_steps=100):
     return v, history
 
 
-def varpro(products, v, colours, error, max_steps=100):
+def lm(products, v, _, error):
+    """Plain Levenberg-Marquardt on every free scalar."""
+
+    def propose(v, G, g, lam):
+        trial = v + _damped(G, g, lam)
+        return trial, products(trial)
+
+    return _levenberg((v, products(v)), propose, products, error)
+
+
+def varpro(products, v, colours, error):
     """Variable projection: colours solved at every point, steps in θ (Kaufman)."""
     c = np.asarray(colours)
     nl = np.setdiff1d(np.arange(len(v)), c)
@@ -81,27 +92,14 @@ def varpro(products, v, colours, error, max_steps=100):
         v[c] += -np.linalg.pinv(G[np.ix_(c, c)], hermitian=True) @ g[c]
         return v, products(v)
 
-    def reduced(G, g):
+    def propose(v, G, g, lam):
         inv = np.linalg.pinv(G[np.ix_(c, c)], hermitian=True)
         H = G[np.ix_(nl, nl)] - G[np.ix_(nl, c)] @ inv @ G[np.ix_(c, nl)]
-        return H, g[nl] - G[np.ix_(nl, c)] @ inv @ g[c]
-
-    v, (G, g, cost) = solved(v)
-    lam, history = 1e-2, []
-    for step in range(max_steps):
-        H, gr = reduced(G, g)
         trial = v.copy()
-        trial[nl] += _damped(H, gr, lam)
-        trial, (Gt, gt, ct) = solved(trial)
-        if ct < cost:
-            done = cost - ct <= RTOL * cost
-            v, G, g, cost, lam = trial, Gt, gt, ct, lam / 3
-            history.append((step + 1, products.calls, error(v)))
-            if done:
-                break
-        else:
-            lam *= 2
-    return v, history
+        trial[nl] += _damped(H, g[nl] - G[np.ix_(nl, c)] @ inv @ g[c], lam)
+        return solved(trial)
+
+    return _levenberg(solved(v), propose, products, error)
 
 
 def main(argv=None) -> int:
