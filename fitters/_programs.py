@@ -29,8 +29,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-import invlight
-from invlight import write_atomically
+from invlight import InvlightError, write_atomically
 
 __all__ = ["Program", "program"]
 
@@ -157,7 +156,7 @@ def _keep(path: Path, data: bytes) -> None:
         entries = sorted(path.parent.glob("*.jaxexport"), key=lambda p: p.stat().st_mtime)
         for old in entries[:-KEEP]:
             old.unlink(missing_ok=True)
-    except (invlight.InvlightError, OSError):
+    except (InvlightError, OSError):
         pass
 
 
