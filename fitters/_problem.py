@@ -18,6 +18,7 @@ from invlight import (
     Chunk,
     Frames,
     InvlightError,
+    basis_channel,
     blend,
     prepare,
     shade_basis,
@@ -417,33 +418,29 @@ def _colour_rows(res: Residuals, values, problem: Problem, spot_smoothing, block
     primal, tangent = _block_tangents(
         res, values, block, lambda *r: [shade_basis(*r, c, spot_smoothing) for c in chunks]
     )
-    clamp = res.scene.light_model.clamp
+    model = res.scene.light_model
     points, tangents = [], []
     for chunk, (constant, colours, factors), (dconstant, dcolours, _) in zip(
-        problem.frames.chunks, primal, tangent
+        chunks, primal, tangent
     ):
         size = chunk.positions[0].shape[0]
         point_channels, chunk_rows = [], []
         for c in range(3):
-            value = constant[c]
-            for t, f in enumerate(factors):
-                value = value + f * colours[t, c]
+            channel = lambda k, c=c: basis_channel(k, colours[:, c], factors, model)  # noqa: E731
             rows = jnp.array(_reaching(channels, c))
             d = dconstant[rows, c][:, None]
             for t, f in enumerate(factors):
                 d = d + f[None, :] * dcolours[rows, t, c][:, None]
-            if clamp:  # GL's clamp, and its derivative (0 outside, 1/2 on the edge)
-                value, slope = jax.jvp(_clamp, (value,), (jnp.ones_like(value),))
+            if model.clamp:  # the channel's slope in its sum: GL's clamp (1/2 on the edge)
+                value, slope = jax.jvp(channel, (constant[c],), (jnp.ones_like(constant[c]),))
                 d = d * slope[None, :]
+            else:
+                value = channel(constant[c])
             point_channels.append(jnp.broadcast_to(value, (size,)))
             chunk_rows.append(jnp.broadcast_to(d, (len(rows), size)))
         points.append(tuple(point_channels))
         tangents.append(chunk_rows)
     return points, tangents
-
-
-def _clamp(x):
-    return jnp.minimum(jnp.maximum(x, 0), 1)
 
 
 def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, block):

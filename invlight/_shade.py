@@ -33,7 +33,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from ._records import Light, LightModel, Material, is_concrete
 
-__all__ = ["shade", "shade_basis_soa", "shade_soa"]
+__all__ = ["basis_channel", "shade", "shade_basis_soa", "shade_soa"]
 
 
 def _is_zero(x) -> bool:
@@ -356,7 +356,8 @@ def shade_basis_soa(
     """The colour `shade_soa` gives, split into what the colours multiply:
     (constant (3,), colours (T, 3), factors: T arrays (N,)) with each channel k
 
-        c_k = constant_k + sum_t factors[t] colours[t, k]    (then clamped, if GL clamps)
+        c_k = constant_k + sum_t factors[t] colours[t, k]    (then clamped, if GL clamps:
+                                                              `basis_channel`)
 
     `colours` are products of a material and a light colour, `constant` the emission and
     the ambient terms no factor scales; neither depends on the points, and the colours
@@ -388,15 +389,28 @@ def _shade_points(
     constant, scaled = _terms(
         P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing
     )
-    channels = []
-    for k in range(3):
-        value = constant[k]
-        for factor, colour in scaled:
-            value = value + factor * colour[k]
-        if light_model.clamp:
-            value = jnp.minimum(jnp.maximum(value, 0), 1)
-        channels.append(jnp.broadcast_to(value, shape))
-    return tuple(channels)
+    return tuple(
+        jnp.broadcast_to(
+            basis_channel(
+                constant[k], [col[k] for _, col in scaled], [f for f, _ in scaled], light_model
+            ),
+            shape,
+        )
+        for k in range(3)
+    )
+
+
+def basis_channel(constant, colours, factors, light_model: LightModel):
+    """One channel from `shade_basis_soa`'s split: constant + sum_t factors[t] colours[t]
+    (in that order), clamped to [0, 1] when `light_model.clamp` (GL's rule; its derivative
+    is 0 outside, 1/2 on the edge).  `constant` and each colour are that channel's
+    scalars, each factor (N,) (or a scalar)."""
+    value = constant
+    for f, colour in zip(factors, colours):
+        value = value + f * colour
+    if light_model.clamp:
+        value = jnp.minimum(jnp.maximum(value, 0), 1)
+    return value
 
 
 def _shade_rows(P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing):
