@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax.numpy as jnp
 import numpy as np
 
 from ._programs import program
@@ -184,14 +183,14 @@ def analyse(residuals, values, problem, active, smoothing, resolution, names) ->
     images do determine it (to about `resolution`, the plateau of its search, degrees).
     """
     params = residuals.params
-    v = jnp.asarray(values)
-    G, _, r = value_gram(residuals, v, problem, jnp.asarray(smoothing, v.dtype))
+    v = np.asarray(values, np.float64)
+    G, _, r = value_gram(residuals, v, problem, np.asarray(smoothing, np.float64))
     G, r = np.asarray(G), np.asarray(r)
     cut = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
     if cut:
         # Everything but the cutoffs on GL's exact edge: the smoothed edge's tails light
         # pixels that no light reaches, and would make a colour seen nowhere look measured.
-        G_exact, _, r = value_gram(residuals, v, problem, jnp.asarray(0.0, v.dtype))
+        G_exact, _, r = value_gram(residuals, v, problem, np.asarray(0.0))
         G_exact, r = np.array(G_exact), np.asarray(r)
         G_exact[cut, :], G_exact[:, cut] = G[cut, :], G[:, cut]
         G = G_exact

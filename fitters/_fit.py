@@ -7,6 +7,7 @@ the analysis (`_analysis`) and the result (`_result`).  docs/fitting.md tells th
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -20,8 +21,8 @@ from ._params import Parameter, all_groups, free_parameters, with_values
 from ._problem import LOSSES, Residuals, make_problem
 from ._quality import Assessment, assess_problem
 from ._result import FitResult, Progress, Stats, Status
-from ._solve import SPOT_SCHEDULE, Settings, Space, plan, solve
-from ._solvers import SOLVERS
+from ._solve import SPOT_SCHEDULE, Settings, Space, plan, prepare_steps, solve
+from ._solvers import MINIMISERS, SOLVERS
 from ._start import start
 
 __all__ = ["QUALITIES", "TOLERANCES", "fit"]
@@ -84,6 +85,7 @@ def fit(
         gbufs = gbuffers(scene) if gbufs is None else gbufs
         whole = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
 
+        @functools.cache
         def problem(f, dtype):
             """The problem on a fraction f of the pixels (`whole` is all of them)."""
             if f == 1 and dtype == jnp.float64:
@@ -94,28 +96,26 @@ def fit(
 
         residuals = Residuals(scene, tuple(params))
         spot = any(p.field == "spot_cutoff" for p in params)
-        if settings.levels[0] < 1:
-            # Compiled now, so that an interrupted fit can be analysed within a moment.
-            v = jnp.zeros(len(params), jnp.float64)
-            value_gram.compiled(residuals, v, whole, jnp.asarray(0.0, v.dtype))
-        begin = start(scene, params, residuals, problem(settings.levels[0], jnp.float64))
-        if not begin.active:
-            raise InvlightError("free: the images determine none of the free parameters")
         linear = settings.loss == "linear"  # (then the solve's residuals are the analysis')
-        space = Space(
+        solving = (
             residuals
             if linear
-            else Residuals(scene, tuple(params), settings.loss, settings.loss_scale),
-            np.array([p.get(scene) for p in params]),
-            begin.active,
+            else Residuals(scene, tuple(params), settings.loss, settings.loss_scale)
         )
+        first = problem(settings.levels[0], jnp.float64)
+        levels = [problem(f, settings.jdtype) for f in settings.levels]
+        _prepare(settings, residuals, solving, [first, whole], levels)
+        begin = start(scene, params, residuals, first)
+        if not begin.active:
+            raise InvlightError("free: the images determine none of the free parameters")
+        space = Space(solving, np.array([p.get(scene) for p in params]), begin.active)
         solution = solve(
             settings,
             space,
             plan(settings, space),
             begin.u[list(begin.active)],
             begin.d,
-            [problem(f, settings.jdtype) for f in settings.levels],
+            levels,
             _reporter(callback, t0),
         )
         values = space.values_at(solution.u)
@@ -144,6 +144,22 @@ def fit(
             groups,
             t0,
         )
+
+
+def _prepare(settings: Settings, residuals, solving, analysed, solved) -> None:
+    """Trace a fit's programs now and compile them side by side on worker threads (most
+    of a first fit's wait): the products of the start and the analysis (float64; at hand
+    for an interrupted fit), the solver's steps for every free scalar moving (the usual
+    plan) and the solve's products."""
+    n = len(residuals.params)
+    for problem in analysed:
+        value_gram.prepare(residuals, np.zeros(n), problem, np.zeros(()))
+    if settings.solver in MINIMISERS:  # (their steps are optimistix's, of the cost)
+        return
+    prepare_steps(settings, Space(solving, np.zeros(n), tuple(range(n))))
+    dtype = settings.jdtype
+    for problem in solved:
+        value_gram.prepare(solving, np.zeros(n, dtype), problem, np.zeros((), dtype))
 
 
 def _settings(

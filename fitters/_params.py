@@ -174,9 +174,10 @@ def free_parameters(scene, groups=None, hold=()) -> list[Parameter]:
 
 def records(scene, params: list[Parameter], values):
     """(material, lights, light_model) with the free scalars set to `values` (an array or
-    a sequence of scalars, traced or not); every other value stays the scene's own,
-    concrete, so shading still specialises."""
+    a sequence of scalars, traced or not; a NumPy array: NumPy records); every other value
+    stays the scene's own, concrete, so shading still specialises."""
     material, lights, model = scene.material, list(scene.lights), scene.light_model
+    xp = np if isinstance(values, np.ndarray) else jnp
     dtype = values.dtype if hasattr(values, "dtype") else jnp.result_type(*values)
     by_group: dict[str, list[tuple[int | None, object]]] = {}
     for k, p in enumerate(params):
@@ -185,14 +186,9 @@ def records(scene, params: list[Parameter], values):
         base = group_value(scene, group)
         if entries[0][0] is None:
             new = entries[0][1]
-        elif len(entries) == base.size:  # every component free: no scene value in the code
-            new = jnp.stack([jnp.asarray(v, dtype) for _, v in sorted(entries, key=_first)])
-        else:
-            new = (
-                jnp.asarray(base, dtype)
-                .at[jnp.array([i for i, _ in entries])]
-                .set(jnp.stack([v for _, v in entries]))
-            )
+        else:  # the free components, and the scene's values of the others (constants)
+            free = dict(entries)
+            new = xp.stack([xp.asarray(free.get(i, base[i]), dtype) for i in range(base.size)])
         kind, light, field, _ = parse_name(group)
         if kind == "material":
             material = eqx.tree_at(lambda r: getattr(r, field), material, new)
@@ -203,13 +199,9 @@ def records(scene, params: list[Parameter], values):
     return material, lights, model
 
 
-def _first(entry):
-    return entry[0]
-
-
 def with_values(scene, params, values):
     """`scene` with the given parameters set, concretely (NumPy float64)."""
-    material, lights, light_model = records(scene, list(params), jnp.asarray(values, jnp.float64))
+    material, lights, light_model = records(scene, list(params), np.asarray(values, np.float64))
     to_np = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), t)  # noqa: E731
     return scene.replace(
         material=to_np(material),

@@ -14,6 +14,9 @@ material, lights and light model: what is not free is baked into the program), i
 parameters and loss; and the structure, shapes and dtypes of the arrays.  The same key
 means the same program.  An unreadable entry is removed and traced anew (one warning); a
 folder that cannot be written is only not used.
+
+Compiling runs on a worker thread (XLA releases the GIL): `Program.prepare` traces now and
+returns, so that a first fit compiles its products and its solver's step side by side.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import hashlib
 import importlib.metadata
 import sys
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import equinox as eqx
@@ -35,6 +39,8 @@ __all__ = ["Program", "program"]
 
 KEEP = 256  # programs kept in the folder; the oldest are removed beyond this
 _SOURCES = ("invlight", "fitters")
+# Compiles side by side: XLA:CPU compiles a program on one core.
+_COMPILER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="invlight-compile")
 
 
 class Program:
@@ -47,8 +53,8 @@ class Program:
         self.fn = fn
         self.like = like
         self.name = fn.__name__
-        self._compiled: OrderedDict = OrderedDict()  # key -> compiled, the 64 newest
-        self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, compiled), 8
+        self._compiled: OrderedDict = OrderedDict()  # key -> Future of compiled, the 64 newest
+        self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, Future), 8
         functools.update_wrapper(self, fn)
 
     def __call__(self, residuals, *args):
@@ -59,10 +65,21 @@ class Program:
         return jax.tree.unflatten(jax.tree.structure(args[self.like]), out)
 
     def compiled(self, residuals, *args):
-        """(the arrays of `args`, the program that takes them), built on first use.  The
-        program of an earlier call is found by its residual object (kept alive with the
-        entry, so that its id stays its own), the arguments' structure, their non-array
-        leaves and the arrays' shapes and dtypes: no hashing of descriptions per call."""
+        """(the arrays of `args`, the program that takes them), built on first use.
+        Arrays may be NumPy's (the program puts them on the device)."""
+        leaves, future = self.prepare(residuals, *args)
+        try:
+            return leaves, future.result()
+        except Exception:  # (not an interrupt: the compile goes on, and is kept)
+            self._forget(future)
+            raise
+
+    def prepare(self, residuals, *args) -> tuple[list, Future]:
+        """(the arrays of `args`, the program that takes them as a Future): traced (or
+        loaded) and lowered now, compiled on a worker thread.  The program of an earlier
+        call is found by its residual object (kept alive with the entry, so that its id
+        stays its own), the arguments' structure, their non-array leaves and the arrays'
+        shapes and dtypes: no hashing of descriptions per call."""
         flat, treedef = jax.tree.flatten(args)
         is_array = [eqx.is_array(x) for x in flat]
         leaves = [x for x, a in zip(flat, is_array) if a]
@@ -71,7 +88,7 @@ class Program:
             treedef,
             tuple(is_array),
             tuple(x for x, a in zip(flat, is_array) if not a),
-            tuple((x.shape, x.dtype) for x in leaves),
+            tuple((x.shape, np.dtype(x.dtype)) for x in leaves),
             jax.config.jax_enable_x64,
         )
         found = self._recent.get(fast)
@@ -79,14 +96,22 @@ class Program:
             dynamic, static = eqx.partition(args, eqx.is_array)
             d_treedef = jax.tree.structure(dynamic)
             key = self.key(residuals, static, d_treedef, leaves)
-            compiled = self._compiled.get(key)
-            if compiled is None:
+            future = self._compiled.get(key)
+            if future is None:
                 exported = self._exported(key, residuals, static, d_treedef, leaves)
-                compiled = jax.jit(exported.call).lower(*leaves).compile()
-            found = (residuals, compiled)
-            _put(self._compiled, key, compiled)
+                # Lowered here: JAX's settings (x64) are the calling thread's.
+                future = _COMPILER.submit(jax.jit(exported.call).lower(*leaves).compile)
+            found = (residuals, future)
+            _put(self._compiled, key, future)
             _put(self._recent, fast, found, size=8)  # (each holds its residual, a scene)
         return leaves, found[1]
+
+    def _forget(self, future: Future) -> None:
+        """Drop a program whose compile failed, so that a later call tries again."""
+        for key in [k for k, f in self._compiled.items() if f is future]:
+            del self._compiled[key]
+        for key in [k for k, (_, f) in self._recent.items() if f is future]:
+            del self._recent[key]
 
     def key(self, residuals, static, treedef, leaves) -> str:
         s_leaves, s_treedef = jax.tree.flatten(static, is_leaf=lambda x: x is None)

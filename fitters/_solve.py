@@ -39,7 +39,16 @@ from ._programs import program
 from ._result import Status
 from ._solvers import HessianForm, make_solver
 
-__all__ = ["SPOT_SCHEDULE", "Settings", "Solution", "Space", "plan", "solve"]
+__all__ = [
+    "SPOT_SCHEDULE",
+    "Settings",
+    "Solution",
+    "Space",
+    "plan",
+    "prepare_steps",
+    "solve",
+    "succeeded",
+]
 
 SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
 ANNEAL_STEPS = 25  # at most, per annealing stage
@@ -213,8 +222,8 @@ def held_by_bounds(space: Space, stage: Run, u, problem, dtype) -> list[int]:
     at_bound = {k: side for k in stage.moving if (side := space.sub[k].at_bound(u[k])) is not None}
     if not at_bound:
         return []
-    values = jnp.asarray(space.values_at(u), dtype)
-    smoothing = jnp.asarray(stage.width if stage.smoothed else 0.0, dtype)
+    values = np.asarray(space.values_at(u), dtype)
+    smoothing = np.asarray(stage.width if stage.smoothed else 0.0, dtype)
     _, g, _ = value_gram(space.residuals, values, problem, smoothing)
     g = np.asarray(g, np.float64)[np.asarray(space.active)]
     # d cost / d value < 0 at the lower bound: the cost falls inside; > 0 at the upper.
@@ -257,8 +266,7 @@ def run_stage(
                 best_cost, best_u, best_values = cost, at, values
             report(stage.name, before + len(costs), cost, size)
             if done:
-                ok = result == optx.RESULTS.successful
-                status = Status.converged if ok else Status.failed
+                status = Status.converged if succeeded(result) else Status.failed
                 break
             if settled and len(costs) > 1:
                 status = Status.converged
@@ -293,19 +301,37 @@ def _advance(solver: HessianForm, state, f, grad, hessian):
     return _cast_floats(solver.advance(state, f, grad, hessian), state.y.dtype)
 
 
+def prepare_steps(settings: Settings, space: Space) -> None:
+    """Trace the least-squares stages' steps for `space` now and compile them on a worker
+    thread: a first fit compiles them while its products compile (`Program.prepare`)."""
+    dtype = settings.jdtype
+    for stage in plan(settings, space):
+        if isinstance(stage, Run) and isinstance(stage.solver, HessianForm):
+            n = len(stage.moving)
+            state = _init(stage.solver, np.zeros(n, dtype))
+            zeros = np.zeros((), dtype), np.zeros(n, dtype), np.zeros((n, n), dtype)
+            _advance.prepare(stage.solver, state, *zeros)
+
+
+def succeeded(result) -> bool:
+    """Whether optimistix's `result` is success, judged on the host (its own comparison
+    is a small compiled program: ~50 ms on a first run)."""
+    return optx.RESULTS[result] == optx.RESULTS[optx.RESULTS.successful]
+
+
 def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limit):
     """Up to `limit` steps of a HessianForm solver from z = 0, yielding after each (z, the
     accepted point's cost, the largest change of z, done, optimistix's result, seconds)."""
     moving = list(stage.moving)
     dtype = settings.jdtype
-    smoothing = jnp.asarray(stage.width if stage.smoothed else 0.0, dtype)
-    state = _init(stage.solver, jnp.zeros(len(moving), dtype))
+    smoothing = np.asarray(stage.width if stage.smoothed else 0.0, dtype)
+    state = _init(stage.solver, np.zeros(len(moving), dtype))
     z = np.zeros(len(moving))
     for _ in range(limit):
         t0 = time.perf_counter()
         z_eval = np.asarray(state.y_eval, np.float64)
         at = _moved(u, moving, d, z_eval)
-        values = jnp.asarray(space.values_at(at), dtype)
+        values = np.asarray(space.values_at(at), dtype)
         G, g, r = value_gram(space.residuals, values, problem, smoothing)
         # To z: v = v(u), u = u0 + d z, so J_z = J_v diag(dv/du d) over the moving scalars.
         scale = (space.dvalue_du(at) * d)[moving]
@@ -313,7 +339,7 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         r = np.asarray(r, np.float64)
         grad = scale * np.asarray(g, np.float64)[rows]
         hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
-        cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        cast = lambda x: np.asarray(x, dtype)  # noqa: E731
         state = _advance(stage.solver, state, cast(0.5 * (r @ r)), cast(grad), cast(hessian))
         cost = float(state.f_info.f)  # (waits for the step)
         done, result = bool(state.terminate), state.result

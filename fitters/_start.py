@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
 
 from ._analysis import column_norms, find_gauges, gauge_warning, value_gram
@@ -36,8 +35,8 @@ def start(scene, params, residuals, problem) -> Start:
     """The start of a fit of `params` (`residuals` = Residuals(scene, params)) on
     `problem` (float64: the first pixel level)."""
     u = np.array([p.to_unconstrained(p.get(scene)) for p in params])
-    v = jnp.asarray(values_of(params, u))
-    G, g, _ = value_gram(residuals, v, problem, jnp.asarray(SPOT_SCHEDULE[0], v.dtype))
+    v = values_of(params, u)
+    G, g, _ = value_gram(residuals, v, problem, np.asarray(SPOT_SCHEDULE[0]))
     G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
@@ -47,14 +46,14 @@ def start(scene, params, residuals, problem) -> Start:
     if colours:
         # Kept only where it lowers the cost: clamping and censoring make the model only
         # piecewise linear in the colours.
-        v_try = best_colours(G, g, np.asarray(v), colours, params)
+        v_try = best_colours(G, g, v, colours, params)
         # The costs on GL's exact edge, from the products (not a program of their own:
         # compiling one cost more than the two evaluations).
         def rss(v):
-            _, _, r = value_gram(residuals, v, problem, jnp.asarray(0.0, v.dtype))
+            _, _, r = value_gram(residuals, v, problem, np.asarray(0.0))
             return float(np.sum(np.square(r)))
 
-        if rss(jnp.asarray(v_try)) < rss(v):
+        if rss(v_try) < rss(v):
             u[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
     # (The colours' columns do not depend on the colours; the others' scales are still
     # close enough to condition the solve.)
