@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import importlib.metadata
 import sys
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -33,7 +32,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from invlight import InvlightError, write_atomically
+from invlight import InvlightError, cache_folder, source_digest, write_atomically
 
 __all__ = ["Program", "program"]
 
@@ -128,7 +127,7 @@ class Program:
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:40]
 
     def _exported(self, key, residuals, static, treedef, leaves):
-        folder = _folder()
+        folder = cache_folder("programs")
         path = None if folder is None else folder / f"{self.name}-{key}.jaxexport"
         if path is not None and path.exists():
             try:
@@ -165,14 +164,6 @@ def program(fn=None, *, like: int | None = None):
     return Program(fn, like)
 
 
-def _folder() -> Path | None:
-    """The programs' folder, beside JAX's compilation cache; None when that is off."""
-    where = jax.config.jax_compilation_cache_dir
-    if not where or not jax.config.jax_enable_compilation_cache:
-        return None
-    return Path(where) / "programs"
-
-
 def _keep(path: Path, data: bytes) -> None:
     """Write `data` to `path`; drop the oldest programs beyond KEEP.  A folder that cannot
     be written is only not used (JAX's cache reports it)."""
@@ -189,11 +180,5 @@ def _keep(path: Path, data: bytes) -> None:
 def _environment() -> str:
     """What every program depends on beyond its arguments: the source code of invlight
     and fitters, the versions of what traces it, the backend, the x64 switch."""
-    digest = hashlib.sha256()
-    for package in _SOURCES:
-        root = Path(sys.modules[package].__file__).parent
-        for f in sorted(root.rglob("*.py")):
-            digest.update(f.relative_to(root).as_posix().encode())
-            digest.update(f.read_bytes())
-    versions = [importlib.metadata.version(p) for p in ("jax", "jaxlib", "equinox")]
-    return f"{digest.hexdigest()} {versions} {jax.default_backend()}"
+    versions = ("jax", "jaxlib", "equinox")
+    return f"{source_digest(_SOURCES, versions)} {jax.default_backend()}"

@@ -45,6 +45,7 @@ __all__ = [
     "image_metrics",
     "noise_floor",
     "quantisation_floor",
+    "ssim",
     "view_residuals",
 ]
 
@@ -319,13 +320,10 @@ def assess_problem(scene, problem, r, n_params: int = 0) -> Assessment:
 
 
 def image_metrics(observed, r, pixel, width: int, height: int) -> dict:
-    """PSNR and scikit-image's SSIM of the fitted view against the observed one (linear
-    values, data range 1): PSNR over the fitted pixels, SSIM over the box that holds them
-    (the pixels not fitted equal in both).  PSNR is 10 log10(1 / mean r²), as
-    skimage.metrics.peak_signal_noise_ratio computes it; that function's module imports
-    scipy.stats (0.3-0.7 s, a tenth of a whole fit), so it is not used."""
-    from skimage.metrics import structural_similarity
-
+    """PSNR and SSIM of the fitted view against the observed one (linear values, data
+    range 1): PSNR over the fitted pixels, SSIM over the box that holds them (the pixels
+    not fitted equal in both).  Both as scikit-image's metrics compute them (a test holds
+    them equal), here in NumPy: their modules import scipy (0.3-0.7 s, a tenth of a fit)."""
     if len(pixel) == 0 or not np.all(np.isfinite(r)):
         return {"psnr": None, "ssim": None}
     fitted = observed + r
@@ -336,12 +334,38 @@ def image_metrics(observed, r, pixel, width: int, height: int) -> dict:
     a, b = np.zeros((height, width, 3)), np.zeros((height, width, 3))
     a.reshape(-1, 3)[pixel], b.reshape(-1, 3)[pixel] = observed, fitted
     a, b = a[box], b[box]
-    if min(a.shape[:2]) < 7:  # SSIM's window
+    if min(a.shape[:2]) < SSIM_WINDOW:
         return {"psnr": psnr, "ssim": None}
-    return {
-        "psnr": psnr,
-        "ssim": float(structural_similarity(a, b, data_range=1.0, channel_axis=2)),
-    }
+    return {"psnr": psnr, "ssim": ssim(a, b)}
+
+
+SSIM_WINDOW = 7
+
+
+def ssim(a, b, k: int = SSIM_WINDOW) -> float:
+    """The mean structural similarity of images a and b (H, W, C), data range 1:
+    skimage.metrics.structural_similarity(a, b, data_range=1, channel_axis=2) (Wang et
+    al. 2004 with a uniform k x k window, sample covariances, the mean over the windows
+    that lie inside the image, then over the channels)."""
+    x = np.moveaxis(np.asarray(a, np.float64), 2, 0)
+    y = np.moveaxis(np.asarray(b, np.float64), 2, 0)
+    ux, uy, uxx, uyy, uxy = _window_sums(np.stack([x, y, x * x, y * y, x * y]), k) / k**2
+    c1, c2 = 0.01**2, 0.03**2
+    sample = k**2 / (k**2 - 1)
+    vx, vy, vxy = sample * (uxx - ux * ux), sample * (uyy - uy * uy), sample * (uxy - ux * uy)
+    s = (2 * ux * uy + c1) * (2 * vxy + c2) / ((ux**2 + uy**2 + c1) * (vx + vy + c2))
+    return float(np.mean(s.reshape(len(x), -1).mean(axis=1)))
+
+
+def _window_sums(x, k: int):
+    """The sums over every k x k window inside the last two axes of x (each shrinks by
+    k - 1), by running sums along each axis."""
+    for axis in (-2, -1):
+        c = np.moveaxis(np.cumsum(x, axis=axis), axis, 0)
+        sums = c[k - 1 :].copy()
+        sums[1:] -= c[:-k]
+        x = np.moveaxis(sums, 0, axis)
+    return x
 
 
 def assess_fit(scene, images, gbufs, fitted_scene, *, mode=None, n_params: int = 0) -> Assessment:

@@ -2,7 +2,10 @@
 
 import importlib.metadata
 
+from ._cache import cache_folder as cache_folder
+from ._cache import cached_arrays as cached_arrays
 from ._cache import enable_compilation_cache as enable_compilation_cache
+from ._cache import source_digest as source_digest
 from ._camera import look_at as look_at
 from ._camera import orbit as orbit
 from ._camera import orthographic as orthographic
@@ -14,6 +17,7 @@ from ._image import image_bits as image_bits
 from ._image import read_image as read_image
 from ._image import write_atomically as write_atomically
 from ._image import write_image as write_image
+from ._mesh import Mesh as Mesh
 from ._records import NO_SPOT as NO_SPOT
 from ._records import RANGES as RANGES
 from ._records import Light as Light

@@ -1,4 +1,5 @@
-"""JAX's persistent compilation cache, for invlight's programs.
+"""The cache: JAX's persistent compilation cache, for invlight's programs, and beside it
+what a repeat run would otherwise recompute the same (`cached_arrays`).
 
 A fit compiles a handful of functions (its step, its Gram matrix, the residuals), which
 takes seconds on a CPU; with the cache a repeat of the same shapes loads them instead.
@@ -7,11 +8,19 @@ workers of a collection), never a library call.  Where: `$INVLIGHT_CACHE_DIR`, e
 user's cache folder (XDG: ~/.cache/invlight/xla).  `INVLIGHT_NO_CACHE=1` or the CLI's
 `--no-cache` turn it off.  A cache that cannot be written is skipped with one warning; a
 corrupt entry is recompiled (JAX reads it, fails, and compiles anew).
+
+Beside JAX's entries, in folders of their own (`cache_folder`), the same switch keeps the
+traced programs of fitters (`programs/`), the meshes as loaded (`meshes/`) and the
+G-buffers of a scene's views (`gbuffers/`), each keyed by everything it is computed from,
+invlight's own source included: a repeat fit reads them and never imports trimesh.
 """
 
 from __future__ import annotations
 
+import functools
 import glob
+import hashlib
+import importlib.metadata
 import os
 import re
 import sys
@@ -19,11 +28,24 @@ import tempfile
 import warnings
 from pathlib import Path
 
-__all__ = ["CACHE_ENV", "NO_CACHE_ENV", "compilation_cache_dir", "enable_compilation_cache"]
+import numpy as np
+
+from ._errors import InvlightError
+
+__all__ = [
+    "CACHE_ENV",
+    "NO_CACHE_ENV",
+    "cache_folder",
+    "cached_arrays",
+    "compilation_cache_dir",
+    "enable_compilation_cache",
+    "source_digest",
+]
 
 CACHE_ENV = "INVLIGHT_CACHE_DIR"
 NO_CACHE_ENV = "INVLIGHT_NO_CACHE"
 MAX_BYTES = 2 << 30  # the oldest entries are evicted beyond this
+MAX_ARRAY_BYTES = 1 << 30  # per folder of `cached_arrays`, likewise
 _CORRUPT = re.compile(r"Error reading persistent compilation cache entry for '([^']+)'")
 
 
@@ -81,3 +103,65 @@ def _one_warning_for_corrupt_entries(path: Path) -> None:
             )
 
     warnings.showwarning = showwarning
+
+
+def cache_folder(name: str) -> Path | None:
+    """The cache's folder `name`, beside JAX's entries, while the cache is on (JAX's
+    `jax_compilation_cache_dir` is set, as `enable_compilation_cache` does); else None."""
+    import jax
+
+    where = jax.config.jax_compilation_cache_dir
+    if not where or not jax.config.jax_enable_compilation_cache:
+        return None
+    return Path(where) / name
+
+
+@functools.cache
+def source_digest(packages: tuple[str, ...], versions: tuple[str, ...] = ()) -> str:
+    """A digest of the named packages' Python source and of the installed versions of
+    `versions`: what a cached result computed by that code depends on."""
+    digest = hashlib.sha256()
+    for package in packages:
+        root = Path(sys.modules[package].__file__).parent
+        for f in sorted(root.rglob("*.py")):
+            digest.update(f.relative_to(root).as_posix().encode())
+            digest.update(f.read_bytes())
+    for name in versions:
+        digest.update(f"{name} {importlib.metadata.version(name)}".encode())
+    return digest.hexdigest()
+
+
+def cached_arrays(name: str, key: str, compute) -> dict:
+    """`compute()` (a dict of NumPy arrays), kept in the cache folder `name` under `key`:
+    read back when it is there, else computed and written (atomically; nothing when the
+    cache is off or cannot be written).  An unreadable entry is removed and computed anew,
+    with one warning.  The folder keeps its newest entries up to MAX_ARRAY_BYTES."""
+    from ._image import write_atomically
+
+    folder = cache_folder(name)
+    path = None if folder is None else folder / f"{key}.npz"
+    if path is not None and path.exists():
+        try:
+            with np.load(path) as entry:
+                return {k: entry[k] for k in entry.files}
+        except Exception as e:  # noqa: BLE001 - any unreadable entry is computed anew
+            path.unlink(missing_ok=True)
+            print(f"warning: {path}: unreadable ({e}); removed, computing anew", file=sys.stderr)
+    arrays = compute()
+    if path is not None:
+        try:
+            write_atomically(path, lambda tmp: np.savez(tmp, **arrays))
+            _evict(folder, MAX_ARRAY_BYTES)
+        except (InvlightError, OSError):
+            pass
+    return arrays
+
+
+def _evict(folder: Path, limit: int) -> None:
+    """Remove the oldest entries of `folder` beyond `limit` bytes in all."""
+    entries = sorted(folder.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True)
+    total = 0
+    for entry in entries:
+        total += entry.stat().st_size
+        if total > limit:
+            entry.unlink(missing_ok=True)

@@ -11,6 +11,10 @@ pixel.  The converse (mesh pixels that look like background) is no evidence: a s
 or a light without ambient leaves parts of a correctly placed mesh black.  So the verdict
 goes by the fraction of the foreground that falls outside the (slightly dilated) mask;
 the overlap (IoU) of the two is reported beside it.
+
+The two image filters (a 3x3 median, a dilation) are NumPy's few lines, equal to
+scipy.ndimage's median_filter(mode="nearest") and binary_dilation: importing scipy.ndimage
+costs ~0.4 s, a tenth of a fit, and a fit checks its cameras every time.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy import ndimage
+from numpy.lib.stride_tricks import sliding_window_view
 
 from ._camera import check_rotation
 from ._errors import InvlightError
@@ -74,7 +78,7 @@ def _foreground(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, str]:
             return alpha > 0, "alpha"
     lum = image[..., :3].mean(axis=2).astype(np.float64)
     # A 3x3 median removes isolated noise (a speck on a black background) and keeps shapes.
-    smooth = ndimage.median_filter(lum, size=3, mode="nearest")
+    smooth = _median3(lum)
     # The background is what the mesh does not cover (all of it, when the camera is right;
     # a low quantile still finds it when a wrong camera puts the object there).
     pool = smooth[~mask] if (~mask).sum() >= _MIN_FOREGROUND else smooth.ravel()
@@ -85,6 +89,30 @@ def _foreground(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, str]:
     span = float(np.quantile(smooth, 0.99)) - background
     margin = max(0.05 * span, 6.0 * noise, 2.0 / 255.0)
     return smooth > background + margin, "brightness"
+
+
+def _median3(x: np.ndarray, rows: int = 256) -> np.ndarray:
+    """The 3x3 median of each pixel of x (H, W), edges repeated outward; by bands of
+    `rows` rows, so that the 9 values per pixel never take more than a band's memory."""
+    padded = np.pad(x, 1, mode="edge")
+    out = np.empty_like(x)
+    for r in range(0, x.shape[0], rows):
+        window = sliding_window_view(padded[r : r + rows + 2], (3, 3))
+        out[r : r + rows] = np.median(window.reshape(*window.shape[:2], 9), axis=2)
+    return out
+
+
+def _dilate(mask: np.ndarray, iterations: int) -> np.ndarray:
+    """`mask` grown by `iterations` pixels along rows and columns (the 4-neighbour cross,
+    iterated: a diamond), nothing beyond the image."""
+    for _ in range(iterations):
+        grown = mask.copy()
+        grown[1:] |= mask[:-1]
+        grown[:-1] |= mask[1:]
+        grown[:, 1:] |= mask[:, :-1]
+        grown[:, :-1] |= mask[:, 1:]
+        mask = grown
+    return mask
 
 
 def _check_view(i: int, view, image: np.ndarray, gb) -> ViewCheck:
@@ -115,7 +143,7 @@ def _check_view(i: int, view, image: np.ndarray, gb) -> ViewCheck:
             "explain it"
         )
         return ViewCheck(i, view.image, covered, n_fg, inside, 0.0, iou, source, "blank", message)
-    grown = ndimage.binary_dilation(mask, iterations=_DILATE)
+    grown = _dilate(mask, _DILATE)
     outside = float((fg & ~grown).sum()) / n_fg
     if outside >= BAD_OUTSIDE:
         verdict = "bad"

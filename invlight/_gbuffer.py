@@ -10,15 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
 
 from invlight._camera import check_matrix, pixel_segments
 from invlight._errors import InvlightError
-
-try:
-    from trimesh.ray.ray_pyembree import RayMeshIntersector as _Intersector
-except ImportError:  # embreex missing: trimesh's own backend, far slower, same answers
-    from trimesh.ray.ray_triangle import RayMeshIntersector as _Intersector
+from invlight._mesh import Mesh
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,10 +54,15 @@ class GBuffer:
         return out.reshape(self.height, self.width, *values.shape[1:])
 
 
-def _intersector(mesh: trimesh.Trimesh):
-    # mesh.ray is cached on the mesh, so every view of one mesh reuses embree's BVH.
+def _intersector(mesh):
+    """The ray caster of a trimesh.Trimesh: embree's, kept on the mesh (`mesh.ray`), so that
+    every view of one mesh reuses its BVH."""
+    try:
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+    except ImportError:  # embreex missing: trimesh's own backend, far slower, same answers
+        from trimesh.ray.ray_triangle import RayMeshIntersector
     ray = mesh.ray
-    return ray if isinstance(ray, _Intersector) else _Intersector(mesh)
+    return ray if isinstance(ray, RayMeshIntersector) else RayMeshIntersector(mesh)
 
 
 # Small-array helpers. On (K, 3) arrays, np.linalg.norm, fancy indexing and BLAS matmul
@@ -126,18 +126,19 @@ def _empty(width: int, height: int) -> GBuffer:
     return GBuffer(width, height, i, i.copy(), f, f.copy(), f.copy(), f.copy(), f.copy())
 
 
-def gbuffer(
-    mesh: trimesh.Trimesh, view, projection, width: int, height: int, vertex_normals=None
-) -> GBuffer:
-    """Ray-cast one view of ``mesh``: what each pixel centre sees, nearest hit only.
+def gbuffer(mesh, view, projection, width: int, height: int, vertex_normals=None) -> GBuffer:
+    """Ray-cast one view of ``mesh`` (a Mesh or a trimesh.Trimesh): what each pixel centre
+    sees, nearest hit only.
 
     ``view`` (world to eye) and ``projection`` (GL clip matrix) follow docs/scene-format.md. Hits in
     front of the near plane or beyond the far plane are dropped, as GL clips them. Normals
     are the mesh's vertex normals (or ``vertex_normals``, (V, 3)) interpolated and
     renormalised; eye-space normals use the inverse transpose of the view's 3x3, as GL does.
     """
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise InvlightError(f"mesh: expected a trimesh.Trimesh, got {type(mesh).__name__}")
+    if isinstance(mesh, Mesh):
+        mesh = mesh.trimesh
+    elif type(mesh).__name__ != "Trimesh":  # (not importing trimesh to ask isinstance)
+        raise InvlightError(f"mesh: expected a Mesh or trimesh.Trimesh, got {type(mesh).__name__}")
     view = check_matrix(view, "view")
     if not np.array_equal(view[3], [0.0, 0.0, 0.0, 1.0]):
         # GL lights in eye space assume an affine modelview; a projective one has no meaning.

@@ -25,6 +25,8 @@ w0 c[i0] + w1 c[i1] + w2 c[i2]: three weighted gathers.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -32,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._cache import cached_arrays, source_digest
 from ._camera import is_orthographic
 from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
@@ -105,11 +108,35 @@ def light_to_eye(light: Light, view) -> Light:
 
 
 def gbuffers(scene) -> list[GBuffer]:
-    """One G-buffer per view of `scene` (ray casting; the expensive, once-only part)."""
-    return [
-        gbuffer(scene.mesh, v.view, v.projection, v.width, v.height, scene.vertex_normals)
-        for v in scene.views
-    ]
+    """One G-buffer per view of `scene` (ray casting; the expensive, once-only part).  Kept
+    in the cache while it is on (`cached_arrays`), by the mesh, its normals and the views'
+    cameras and sizes."""
+    key = hashlib.sha256(source_digest(("invlight",), ("trimesh",)).encode())
+    for a in (scene.mesh.vertices, scene.mesh.faces, scene.vertex_normals):
+        key.update(np.ascontiguousarray(a).tobytes())
+    for v in scene.views:
+        key.update(f"{v.width} {v.height}".encode() + v.view.tobytes() + v.projection.tobytes())
+
+    def cast():
+        out = {}
+        for i, v in enumerate(scene.views):
+            gb = gbuffer(scene.mesh, v.view, v.projection, v.width, v.height, scene.vertex_normals)
+            out.update({f"{i}.{name}": getattr(gb, name) for name in _GBUFFER_ARRAYS})
+        return out
+
+    arrays = cached_arrays("gbuffers", key.hexdigest(), cast)
+    views = []
+    for i, v in enumerate(scene.views):
+        fields = {name: arrays[f"{i}.{name}"] for name in _GBUFFER_ARRAYS}
+        for a in fields.values():
+            a.setflags(write=False)
+        views.append(GBuffer(v.width, v.height, **fields))
+    return views
+
+
+_GBUFFER_ARRAYS = tuple(
+    f.name for f in dataclasses.fields(GBuffer) if f.name not in ("width", "height")
+)
 
 
 def _is_rigid(view) -> bool:

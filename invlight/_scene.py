@@ -12,16 +12,17 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import hashlib
 import json
 import math
 import re
 from collections import Counter
 from pathlib import Path, PurePath, PureWindowsPath
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 import numpy as np
-import trimesh
 
+from ._cache import cached_arrays, source_digest
 from ._camera import check_matrix, check_rotation
 from ._errors import InvlightError
 from ._image import (
@@ -32,7 +33,11 @@ from ._image import (
     read_image,
     write_atomically,
 )
+from ._mesh import Mesh
 from ._records import MAX_MAGNITUDE, Light, LightModel, Material
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = [
     "FORMAT",
@@ -116,13 +121,14 @@ class View:
 class Scene:
     """Everything scene.json describes, with the mesh loaded.
 
-    `lights` hold world-space positions and spot directions.  `vertex_normals` are unit
-    (V, 3) float64: the file's own when it has them, else computed by trimesh.  Relative
+    `mesh` is a `Mesh` (vertex and face arrays; a trimesh.Trimesh given is taken as its
+    arrays).  `lights` hold world-space positions and spot directions.  `vertex_normals`
+    are unit (V, 3) float64: the file's own when it has them, else computed by trimesh.  Relative
     paths (`mesh_path`, each view's `image`) resolve against `root`, the folder of
     scene.json (the working directory when None).
     """
 
-    mesh: trimesh.Trimesh
+    mesh: Mesh
     vertex_normals: np.ndarray
     material: Material
     lights: tuple[Light, ...]
@@ -137,6 +143,7 @@ class Scene:
         # Sequences become tuples so that a frozen Scene cannot change behind a fit's back.
         for name in ("lights", "views", "free"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+        object.__setattr__(self, "mesh", Mesh.of(self.mesh))
         normals = np.asarray(self.vertex_normals, dtype=np.float64)
         if normals.shape != np.shape(self.mesh.vertices):
             raise InvlightError(
@@ -504,26 +511,56 @@ def _all_groups() -> list[str]:
 
 
 def _load_mesh(r: _Reader, path: Path, mesh: trimesh.Trimesh | None):
-    """The mesh (read from `path` unless given) and its unit vertex normals, checked."""
+    """The mesh (read from `path` unless given) and its unit vertex normals, checked.  A
+    file's are kept in the cache while it is on (`cached_arrays`), by its bytes."""
     name = r.value
-    if mesh is None:
+    if mesh is not None:
+        mesh = mesh.trimesh if isinstance(mesh, Mesh) else mesh
+        _check_mesh(r, name, mesh)
+        return Mesh.of(mesh), _vertex_normals(r, name, mesh)
+    cannot = f"cannot read {name!r}"
+    if not path.is_file():
+        r.fail(f"{cannot}: {'not a file' if path.exists() else 'no such file'} ({path})")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        r.fail(f"{cannot}: {e.strerror or e} ({path})")
+
+    def read():
         mesh = _read_mesh(r, path)
-    _check_mesh(r, name, mesh)
-    return mesh, _vertex_normals(r, name, mesh)
+        _check_mesh(r, name, mesh)
+        normals = _vertex_normals(r, name, mesh)
+        return {"vertices": mesh.vertices, "faces": mesh.faces, "normals": normals}
+
+    if path.suffix.lower() in _ONE_FILE_FORMATS:
+        key = hashlib.sha256(data)
+        key.update(f"{path.suffix.lower()} {source_digest(('invlight',), ('trimesh',))}".encode())
+        arrays = cached_arrays("meshes", key.hexdigest(), read)
+    else:  # (a .gltf's buffers, say, are files of their own: not keyed by these bytes)
+        arrays = read()
+    return Mesh(arrays["vertices"], arrays["faces"]), np.asarray(arrays["normals"])
+
+
+# Mesh formats whose file holds the whole geometry: kept in the cache by the file's bytes.
+_ONE_FILE_FORMATS = (".ply", ".stl", ".obj", ".off", ".glb")
 
 
 def _read_mesh(r: _Reader, path: Path) -> trimesh.Trimesh:
-    cannot = f"cannot read {r.value!r}"
-    if not path.is_file():
-        r.fail(f"{cannot}: {'not a file' if path.exists() else 'no such file'} ({path})")
+    import trimesh
+
     try:
         loaded = trimesh.load_scene(str(path), process=False)
         return _single_mesh(loaded) or loaded.to_mesh()
     except Exception as e:  # trimesh's readers fail in many ways: ValueError, IndexError, ...
-        r.fail(f"{cannot}: corrupt, truncated or not a mesh format ({type(e).__name__}: {e})")
+        r.fail(
+            f"cannot read {r.value!r}: corrupt, truncated or not a mesh format "
+            f"({type(e).__name__}: {e})"
+        )
 
 
 def _single_mesh(loaded: trimesh.Scene) -> trimesh.Trimesh | None:
+    import trimesh
+
     # Scene.to_mesh() (what trimesh.load(force="mesh") does) bakes node transforms into
     # copies, and Trimesh.copy() forgets the normals read from the file.  A file with one
     # untransformed mesh (any PLY, STL, OFF, most OBJ) is therefore taken as loaded.
@@ -589,6 +626,8 @@ def _vertex_normals(r: _Reader, name: str, mesh: trimesh.Trimesh) -> np.ndarray:
     # trimesh keeps a file's normals and computes them otherwise (area-weighted), so the
     # file had its own where they differ from the computed ones; only those are checked
     # (a vertex that only degenerate faces use has a computed normal of 0).
+    import trimesh
+
     normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
     computed = trimesh.geometry.weighted_vertex_normals(
         len(mesh.vertices), mesh.faces, mesh.face_normals, mesh.face_angles
@@ -662,13 +701,14 @@ def save_scene(scene: Scene, path, *, write_mesh: bool = True) -> None:
     The scene is validated first, exactly as `load_scene` would, so a file that cannot be
     read back is never written.  Both files are replaced atomically, the mesh first.
     """
+    import trimesh
+
     path = Path(path)
     data = scene_to_dict(scene)
-    mesh = scene.mesh
-    if write_mesh:  # check the normals as they will be read back from the file
-        mesh = trimesh.Trimesh(
-            mesh.vertices, mesh.faces, vertex_normals=scene.vertex_normals, process=False
-        )
+    # Checked with the normals as they will be read back (from the file written here).
+    mesh = trimesh.Trimesh(
+        scene.mesh.vertices, scene.mesh.faces, vertex_normals=scene.vertex_normals, process=False
+    )
     scene_from_dict(data, path.parent, str(path), mesh=mesh)
     if write_mesh:
         mesh_file = path.parent / scene.mesh_path

@@ -100,3 +100,20 @@ def test_table_has_a_row_per_view(sets):
     table = format_checks(check_cameras(s.truth, list(s.images)))
     lines = table.splitlines()
     assert len(lines) == 4 and "verdict" in lines[0] and lines[1].endswith("ok")
+
+
+def test_the_image_filters_are_scipys():
+    from scipy import ndimage
+
+    from invlight._check import _dilate, _median3
+
+    rng = np.random.default_rng(5)
+    for shape in [(1, 1), (2, 7), (40, 40), (600, 301)]:
+        x = rng.random(shape)
+        x[rng.random(shape) < 0.3] = 0.5  # ties
+        np.testing.assert_array_equal(_median3(x), ndimage.median_filter(x, 3, mode="nearest"))
+        mask = rng.random(shape) < 0.02
+        for n in (0, 1, 2, 5):
+            np.testing.assert_array_equal(
+                _dilate(mask, n), ndimage.binary_dilation(mask, iterations=n) if n else mask
+            )

@@ -16,6 +16,7 @@ from fitters._quality import (
     image_metrics,
     noise_floor,
     quantisation_floor,
+    ssim,
     view_residuals,
 )
 
@@ -165,6 +166,18 @@ def test_image_metrics_are_scikit_images():
     ssim = structural_similarity(a[box], b[box], data_range=1.0, channel_axis=2)
     assert got["ssim"] == pytest.approx(ssim, rel=1e-12)
     assert image_metrics(observed, 0 * r, pixel, width, height)["psnr"] == float("inf")
+
+
+@pytest.mark.parametrize("shape", [(7, 7, 3), (9, 31, 3), (64, 48, 1), (150, 97, 3)])
+def test_ssim_is_scikit_images(shape):
+    from skimage.metrics import structural_similarity
+
+    rng = np.random.default_rng(shape[1])
+    a = rng.random(shape) * 0.3 + np.linspace(0, 0.6, shape[1])[None, :, None]
+    for b in (a + rng.normal(0, 0.02, shape), np.clip(a * 1.3, 0, 1), a[::-1].copy()):
+        want = structural_similarity(a, b, data_range=1.0, channel_axis=2)
+        assert ssim(a, b) == pytest.approx(want, rel=1e-12, abs=1e-14)
+    assert ssim(a, a) == pytest.approx(1.0, rel=1e-14)
 
 
 def test_bad_arguments():

@@ -1,0 +1,126 @@
+"""The cache beside JAX's compiled programs (`invlight._cache`): meshes as loaded and
+G-buffers, kept by everything they are computed from, so that a repeat fit reads them
+and never imports trimesh or scipy's image and spatial modules."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+import trimesh
+
+import data_synth
+import invlight
+from invlight import InvlightError, Mesh
+
+
+@pytest.fixture
+def cache(tmp_path):
+    """The cache on, in tmp_path, for the test (as `enable_compilation_cache` turns it on)."""
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "cache"))
+    yield tmp_path / "cache"
+    jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("set")
+    data_synth.make("spot_sphere", views=2, size=(32, 32), shading="vertex").write(out)
+    return out
+
+
+def _same_gbuffers(a, b):
+    for x, y in zip(a, b, strict=True):
+        for name in ("pixel", "triangle", "barycentric", "position_eye", "normal_world"):
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+
+
+def test_a_mesh_holds_read_only_arrays():
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    mesh = Mesh.of(sphere)
+    np.testing.assert_array_equal(mesh.vertices, sphere.vertices)
+    assert mesh.faces.dtype == np.int64 and Mesh.of(mesh) is mesh
+    with pytest.raises(ValueError):
+        mesh.vertices[0, 0] = 1.0
+    assert mesh.trimesh is mesh.trimesh  # built once, with its ray caster
+    np.testing.assert_array_equal(mesh.trimesh.faces, sphere.faces)
+    with pytest.raises(InvlightError, match="faces must be"):
+        Mesh(sphere.vertices, sphere.faces[:, :2])
+
+
+def test_a_repeat_load_reads_the_cache(cache, folder):
+    first = invlight.load_scene(folder / "scene.json")
+    (entry,) = (cache / "meshes").glob("*.npz")
+    gbufs = invlight.gbuffers(first)
+    assert len(list((cache / "gbuffers").glob("*.npz"))) == 1
+    again = invlight.load_scene(folder / "scene.json")
+    np.testing.assert_array_equal(again.mesh.vertices, first.mesh.vertices)
+    np.testing.assert_array_equal(again.vertex_normals, first.vertex_normals)
+    _same_gbuffers(invlight.gbuffers(again), gbufs)
+    assert len(list((cache / "gbuffers").glob("*.npz"))) == 1
+    # Another camera is another entry, not the stale one.
+    view = again.views[0]
+    moved = again.replace(views=(dataclasses.replace(view, width=30),))
+    assert invlight.gbuffers(moved)[0].width == 30
+    assert len(list((cache / "gbuffers").glob("*.npz"))) == 2
+
+
+def test_an_edited_mesh_file_is_read_anew(cache, tmp_path, folder):
+    scene = invlight.load_scene(folder / "scene.json")
+    here = tmp_path / "edited"
+    moved = scene.replace(mesh=Mesh(scene.mesh.vertices * 1.5, scene.mesh.faces), root=here)
+    invlight.save_scene(moved, here / "scene.json")
+    loaded = invlight.load_scene(here / "scene.json")
+    np.testing.assert_allclose(loaded.mesh.vertices, scene.mesh.vertices * 1.5)
+    assert len(list((cache / "meshes").glob("*.npz"))) == 2
+
+
+def test_an_unreadable_entry_is_computed_anew(cache, folder, capfd):
+    scene = invlight.load_scene(folder / "scene.json")
+    gbufs = invlight.gbuffers(scene)
+    for entry in cache.glob("*/*.npz"):
+        entry.write_bytes(b"not an npz")
+    again = invlight.load_scene(folder / "scene.json")
+    _same_gbuffers(invlight.gbuffers(again), gbufs)
+    err = capfd.readouterr().err
+    assert err.count("warning:") == 2 and err.count("removed, computing anew") == 2
+    invlight.gbuffers(again)
+    assert "unreadable" not in capfd.readouterr().err  # rewritten
+
+
+def test_without_the_cache_nothing_is_kept(tmp_path, folder):
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        invlight.gbuffers(invlight.load_scene(folder / "scene.json"))
+        assert invlight.cache_folder("gbuffers") is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_a_repeat_fit_imports_neither_trimesh_nor_scipys_image_modules(tmp_path, folder):
+    env = {**os.environ, "INVLIGHT_CACHE_DIR": str(tmp_path / "cache")}
+    fit = [sys.executable, "-X", "importtime", "-m", "invlight.cli", "fit", str(folder)]
+    first = subprocess.run(
+        fit + ["--out", str(tmp_path / "a.json")], env=env, capture_output=True, text=True
+    )
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert " trimesh" in first.stderr  # the first run reads the mesh and casts the rays
+    again = subprocess.run(
+        fit + ["--out", str(tmp_path / "b.json")], env=env, capture_output=True, text=True
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    imported = {
+        line.rsplit("|", 1)[-1].strip() for line in again.stderr.splitlines() if "|" in line
+    }
+    for module in ("trimesh", "scipy.spatial", "scipy.ndimage", "skimage"):
+        assert module not in imported
+    a, b = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("a.json", "b.json"))
+    assert [p["value"] for p in a] == [p["value"] for p in b]
