@@ -24,6 +24,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import sys
+import threading
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -54,6 +55,7 @@ class Program:
         self.name = fn.__name__
         self._compiled: OrderedDict = OrderedDict()  # key -> Future of compiled, the 64 newest
         self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, Future), 8
+        self._lock = threading.Lock()  # (fits in threads of one process share the memos)
         functools.update_wrapper(self, fn)
 
     def __call__(self, residuals, *args):
@@ -90,27 +92,31 @@ class Program:
             tuple((x.shape, np.dtype(x.dtype)) for x in leaves),
             jax.config.jax_enable_x64,
         )
-        found = self._recent.get(fast)
+        with self._lock:
+            found = self._recent.get(fast)
         if found is None:
             dynamic, static = eqx.partition(args, eqx.is_array)
             d_treedef = jax.tree.structure(dynamic)
             key = self.key(residuals, static, d_treedef, leaves)
-            future = self._compiled.get(key)
+            with self._lock:
+                future = self._compiled.get(key)
             if future is None:
                 exported = self._exported(key, residuals, static, d_treedef, leaves)
                 # Lowered here: JAX's settings (x64) are the calling thread's.
                 future = _COMPILER.submit(jax.jit(exported.call).lower(*leaves).compile)
             found = (residuals, future)
-            _put(self._compiled, key, future)
-            _put(self._recent, fast, found, size=8)  # (each holds its residual, a scene)
+            with self._lock:
+                _put(self._compiled, key, future)
+                _put(self._recent, fast, found, size=8)  # (each holds its residual, a scene)
         return leaves, found[1]
 
     def _forget(self, future: Future) -> None:
         """Drop a program whose compile failed, so that a later call tries again."""
-        for key in [k for k, f in self._compiled.items() if f is future]:
-            del self._compiled[key]
-        for key in [k for k, (_, f) in self._recent.items() if f is future]:
-            del self._recent[key]
+        with self._lock:
+            for key in [k for k, f in self._compiled.items() if f is future]:
+                del self._compiled[key]
+            for key in [k for k, (_, f) in self._recent.items() if f is future]:
+                del self._recent[key]
 
     def key(self, residuals, static, treedef, leaves) -> str:
         s_leaves, s_treedef = jax.tree.flatten(static, is_leaf=lambda x: x is None)

@@ -63,6 +63,24 @@ def test_traced_once_then_loaded_by_another_program(cache):
     assert len(traces) == 4 and len(list(cache.glob("*.jaxexport"))) == 4
 
 
+def test_prepared_programs_compile_aside_and_take_numpy_inputs(cache):
+    from concurrent.futures import ThreadPoolExecutor
+
+    traces, fn = _counting()
+    program = Program(fn)
+    static, pair = Static(2.0), (np.asarray(2.0), np.asarray(3.0))
+    leaves, future = program.prepare(static, np.arange(5.0), pair)  # traced now
+    assert len(traces) == 1 and len(leaves) == 3
+    # Calls with the structure find it; NumPy and JAX inputs are the same structure.
+    assert float(program(static, np.arange(5.0), pair)) == 26.0
+    assert float(program(static, jnp.arange(5.0), pair)) == 26.0
+    assert future.done() and len(traces) == 1
+    # From several threads at once: the same answers.
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda k: float(program(static, np.arange(5.0) + k, pair)), range(8)))
+    assert got == [26.0 + 2 * 5 * k for k in range(8)] and len(traces) == 1
+
+
 def test_an_unreadable_program_is_traced_anew(cache, capfd):
     traces, fn = _counting()
     x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))

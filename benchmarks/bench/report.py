@@ -62,7 +62,8 @@ def headline(rows) -> dict:
         scipy_jaxjac_over_invlight=ratio(exact, inv),
         scipy_2point_over_default=ratio(two, default),
         scipy_jaxjac_over_default=ratio(exact, default),
-        goal=10.0,
+        goal_fastest=20.0,  # the goals (#11): scipy 2-point / invlight
+        goal_default=10.0,
     )
     for mode in ("fragment", "vertex"):
         d = [r for r in rows if r.get("default") and r.get("mode") == mode
@@ -122,10 +123,10 @@ def headline_lines(h) -> list[str]:
     lines += [
         "",
         f"**scipy trf 2-point fastest to 1e-4 / invlight fastest to 1e-4 = "
-        f"{x(h['scipy_2point_over_invlight'])}** (goal: {h['goal']:g}× or more); "
+        f"{x(h['scipy_2point_over_invlight'])}** (goal: {h['goal_fastest']:g}× or more); "
         f"scipy trf JAX Jacobian / invlight fastest = {x(h['scipy_jaxjac_over_invlight'])}; "
-        f"against the default fit: 2-point {x(h['scipy_2point_over_default'])}, JAX Jacobian "
-        f"{x(h['scipy_jaxjac_over_default'])}.",
+        f"against the default fit: **2-point {x(h['scipy_2point_over_default'])}** (goal: "
+        f"{h['goal_default']:g}× or more), JAX Jacobian {x(h['scipy_jaxjac_over_default'])}.",
     ]
     return lines
 
