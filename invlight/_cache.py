@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ._errors import InvlightError
+from ._image import write_atomically
 
 __all__ = [
     "CACHE_ENV",
@@ -136,8 +137,6 @@ def cached_arrays(name: str, key: str, compute) -> dict:
     read back when it is there, else computed and written (atomically; nothing when the
     cache is off or cannot be written).  An unreadable entry is removed and computed anew,
     with one warning.  The folder keeps its newest entries up to MAX_ARRAY_BYTES."""
-    from ._image import write_atomically
-
     folder = cache_folder(name)
     path = None if folder is None else folder / f"{key}.npz"
     if path is not None and path.exists():
