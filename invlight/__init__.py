@@ -3,7 +3,6 @@
 import importlib.metadata
 
 from ._cache import cache_folder as cache_folder
-from ._cache import cached_arrays as cached_arrays
 from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._cache import source_digest as source_digest
 from ._camera import look_at as look_at

@@ -270,7 +270,8 @@ def _extreme_setup(case, dtype):
     return P, n, material, light
 
 
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+# float32 in the slow set: with both viewers it costs ~1 min of the default run's 10.
+@pytest.mark.parametrize("dtype", [pytest.param(np.float32, marks=pytest.mark.slow), np.float64])
 @pytest.mark.parametrize("local_viewer", [False, True])
 def test_values_and_jacobians_finite_at_the_extremes(dtype, local_viewer):
     # Every case traced through the general path at once: the records of all cases are
