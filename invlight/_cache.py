@@ -147,7 +147,8 @@ def cached_arrays(name: str, key: str, compute) -> dict:
             path.unlink(missing_ok=True)
             print(f"warning: {path}: unreadable ({e}); removed, computing anew", file=sys.stderr)
     arrays = compute()
-    if path is not None:
+    # (An entry larger than the folder may hold is not written: it would be evicted at once.)
+    if path is not None and sum(np.asarray(a).nbytes for a in arrays.values()) <= MAX_ARRAY_BYTES:
         try:
             write_atomically(path, lambda tmp: np.savez(tmp, **arrays))
             _evict(folder, MAX_ARRAY_BYTES)

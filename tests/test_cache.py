@@ -95,6 +95,13 @@ def test_an_unreadable_entry_is_computed_anew(cache, folder, capfd):
     assert "unreadable" not in capfd.readouterr().err  # rewritten
 
 
+def test_an_entry_larger_than_the_folder_is_not_written(cache, folder, monkeypatch):
+    monkeypatch.setattr(invlight._cache, "MAX_ARRAY_BYTES", 1000)
+    scene = invlight.load_scene(folder / "scene.json")  # (its mesh: over 1000 bytes)
+    invlight.gbuffers(scene)
+    assert not list(cache.glob("*/*.npz"))
+
+
 def test_without_the_cache_nothing_is_kept(tmp_path, folder):
     before = jax.config.jax_compilation_cache_dir
     jax.config.update("jax_compilation_cache_dir", None)
