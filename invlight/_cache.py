@@ -132,13 +132,26 @@ def source_digest(packages: tuple[str, ...], versions: tuple[str, ...] = ()) -> 
     return digest.hexdigest()
 
 
-def cached_arrays(name: str, key: str, compute) -> dict:
-    """`compute()` (a dict of NumPy arrays), kept in the cache folder `name` under `key`:
-    read back when it is there, else computed and written (atomically; nothing when the
-    cache is off or cannot be written).  An unreadable entry is removed and computed anew,
-    with one warning.  The folder keeps its newest entries up to MAX_ARRAY_BYTES."""
+def cached_arrays(name: str, parts, compute) -> dict:
+    """`compute()` (a dict of NumPy arrays), kept in the cache folder `name` under the key
+    of `parts` (bytes or arrays: what it is computed from) and of the code that computes it
+    (invlight's source, trimesh's version): read back when it is there, else computed and
+    written (atomically; nothing when the cache is off or cannot be written).  An
+    unreadable entry is removed and computed anew, with one warning.  The folder keeps its
+    newest entries up to MAX_ARRAY_BYTES."""
     folder = cache_folder(name)
-    path = None if folder is None else folder / f"{key}.npz"
+    path = None
+    if folder is not None:
+        key = hashlib.sha256(source_digest(("invlight",), ("trimesh",)).encode())
+        for part in parts:  # (each with its size: no two lists of parts run together)
+            part = (
+                np.frombuffer(part, np.uint8)
+                if isinstance(part, bytes)
+                else np.ascontiguousarray(part)
+            )
+            key.update(f"{part.dtype} {part.shape}".encode())
+            key.update(part)
+        path = folder / f"{key.hexdigest()}.npz"
     if path is not None and path.exists():
         try:
             with np.load(path) as entry:

@@ -26,7 +26,6 @@ w0 c[i0] + w1 c[i1] + w2 c[i2]: three weighted gathers.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -34,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cache import cached_arrays, source_digest
+from ._cache import cached_arrays
 from ._camera import is_orthographic
 from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
@@ -111,11 +110,9 @@ def gbuffers(scene) -> list[GBuffer]:
     """One G-buffer per view of `scene` (ray casting; the expensive, once-only part).  Kept
     in the cache while it is on (`cached_arrays`), by the mesh, its normals and the views'
     cameras and sizes."""
-    key = hashlib.sha256(source_digest(("invlight",), ("trimesh",)).encode())
-    for a in (scene.mesh.vertices, scene.mesh.faces, scene.vertex_normals):
-        key.update(np.ascontiguousarray(a).tobytes())
+    parts = [scene.mesh.vertices, scene.mesh.faces, scene.vertex_normals]
     for v in scene.views:
-        key.update(f"{v.width} {v.height}".encode() + v.view.tobytes() + v.projection.tobytes())
+        parts += [np.array([v.width, v.height]), v.view, v.projection]
 
     def cast():
         out = {}
@@ -124,7 +121,7 @@ def gbuffers(scene) -> list[GBuffer]:
             out.update({f"{i}.{name}": getattr(gb, name) for name in _GBUFFER_ARRAYS})
         return out
 
-    arrays = cached_arrays("gbuffers", key.hexdigest(), cast)
+    arrays = cached_arrays("gbuffers", parts, cast)
     views = []
     for i, v in enumerate(scene.views):
         fields = {name: arrays[f"{i}.{name}"] for name in _GBUFFER_ARRAYS}

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import hashlib
 import json
 import math
 import re
@@ -22,7 +21,7 @@ from typing import TYPE_CHECKING, NoReturn
 
 import numpy as np
 
-from ._cache import cached_arrays, source_digest
+from ._cache import cached_arrays
 from ._camera import check_matrix, check_rotation
 from ._errors import InvlightError
 from ._image import (
@@ -518,13 +517,9 @@ def _load_mesh(r: _Reader, path: Path, mesh: trimesh.Trimesh | None):
         mesh = mesh.trimesh if isinstance(mesh, Mesh) else mesh
         _check_mesh(r, name, mesh)
         return Mesh.of(mesh), _vertex_normals(r, name, mesh)
-    cannot = f"cannot read {name!r}"
     if not path.is_file():
-        r.fail(f"{cannot}: {'not a file' if path.exists() else 'no such file'} ({path})")
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        r.fail(f"{cannot}: {e.strerror or e} ({path})")
+        what = "not a file" if path.exists() else "no such file"
+        r.fail(f"cannot read {name!r}: {what} ({path})")
 
     def read():
         mesh = _read_mesh(r, path)
@@ -533,9 +528,11 @@ def _load_mesh(r: _Reader, path: Path, mesh: trimesh.Trimesh | None):
         return {"vertices": mesh.vertices, "faces": mesh.faces, "normals": normals}
 
     if path.suffix.lower() in _ONE_FILE_FORMATS:
-        key = hashlib.sha256(data)
-        key.update(f"{path.suffix.lower()} {source_digest(('invlight',), ('trimesh',))}".encode())
-        arrays = cached_arrays("meshes", key.hexdigest(), read)
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            r.fail(f"cannot read {name!r}: {e.strerror or e} ({path})")
+        arrays = cached_arrays("meshes", [path.suffix.lower().encode(), data], read)
     else:  # (a .gltf's buffers, say, are files of their own: not keyed by these bytes)
         arrays = read()
     return Mesh(arrays["vertices"], arrays["faces"]), np.asarray(arrays["normals"])
