@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 import trimesh
@@ -18,15 +17,6 @@ import trimesh
 import data_synth
 import invlight
 from invlight import InvlightError, Mesh
-
-
-@pytest.fixture
-def cache(tmp_path):
-    """The cache on, in tmp_path, for the test (as `enable_compilation_cache` turns it on)."""
-    before = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "cache"))
-    yield tmp_path / "cache"
-    jax.config.update("jax_compilation_cache_dir", before)
 
 
 @pytest.fixture(scope="module")
@@ -55,37 +45,37 @@ def test_a_mesh_holds_read_only_arrays():
         Mesh(sphere.vertices, sphere.faces[:, :2])
 
 
-def test_a_repeat_load_reads_the_cache(cache, folder):
+def test_a_repeat_load_reads_the_cache(cache_on, folder):
     first = invlight.load_scene(folder / "scene.json")
-    (entry,) = (cache / "meshes").glob("*.npz")
+    (entry,) = (cache_on / "meshes").glob("*.npz")
     gbufs = invlight.gbuffers(first)
-    assert len(list((cache / "gbuffers").glob("*.npz"))) == 1
+    assert len(list((cache_on / "gbuffers").glob("*.npz"))) == 1
     again = invlight.load_scene(folder / "scene.json")
     np.testing.assert_array_equal(again.mesh.vertices, first.mesh.vertices)
     np.testing.assert_array_equal(again.vertex_normals, first.vertex_normals)
     _same_gbuffers(invlight.gbuffers(again), gbufs)
-    assert len(list((cache / "gbuffers").glob("*.npz"))) == 1
+    assert len(list((cache_on / "gbuffers").glob("*.npz"))) == 1
     # Another camera is another entry, not the stale one.
     view = again.views[0]
     moved = again.replace(views=(dataclasses.replace(view, width=30),))
     assert invlight.gbuffers(moved)[0].width == 30
-    assert len(list((cache / "gbuffers").glob("*.npz"))) == 2
+    assert len(list((cache_on / "gbuffers").glob("*.npz"))) == 2
 
 
-def test_an_edited_mesh_file_is_read_anew(cache, tmp_path, folder):
+def test_an_edited_mesh_file_is_read_anew(cache_on, tmp_path, folder):
     scene = invlight.load_scene(folder / "scene.json")
     here = tmp_path / "edited"
     moved = scene.replace(mesh=Mesh(scene.mesh.vertices * 1.5, scene.mesh.faces), root=here)
     invlight.save_scene(moved, here / "scene.json")
     loaded = invlight.load_scene(here / "scene.json")
     np.testing.assert_allclose(loaded.mesh.vertices, scene.mesh.vertices * 1.5)
-    assert len(list((cache / "meshes").glob("*.npz"))) == 2
+    assert len(list((cache_on / "meshes").glob("*.npz"))) == 2
 
 
-def test_an_unreadable_entry_is_computed_anew(cache, folder, capfd):
+def test_an_unreadable_entry_is_computed_anew(cache_on, folder, capfd):
     scene = invlight.load_scene(folder / "scene.json")
     gbufs = invlight.gbuffers(scene)
-    for entry in cache.glob("*/*.npz"):
+    for entry in cache_on.glob("*/*.npz"):
         entry.write_bytes(b"not an npz")
     again = invlight.load_scene(folder / "scene.json")
     _same_gbuffers(invlight.gbuffers(again), gbufs)
@@ -95,21 +85,16 @@ def test_an_unreadable_entry_is_computed_anew(cache, folder, capfd):
     assert "unreadable" not in capfd.readouterr().err  # rewritten
 
 
-def test_an_entry_larger_than_the_folder_is_not_written(cache, folder, monkeypatch):
+def test_an_entry_larger_than_the_folder_is_not_written(cache_on, folder, monkeypatch):
     monkeypatch.setattr(invlight._cache, "MAX_ARRAY_BYTES", 1000)
     scene = invlight.load_scene(folder / "scene.json")  # (its mesh: over 1000 bytes)
     invlight.gbuffers(scene)
-    assert not list(cache.glob("*/*.npz"))
+    assert not list(cache_on.glob("*/*.npz"))
 
 
-def test_without_the_cache_nothing_is_kept(tmp_path, folder):
-    before = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", None)
-    try:
-        invlight.gbuffers(invlight.load_scene(folder / "scene.json"))
-        assert invlight.cache_folder("gbuffers") is None
-    finally:
-        jax.config.update("jax_compilation_cache_dir", before)
+def test_without_the_cache_nothing_is_kept(folder, cache_off):
+    invlight.gbuffers(invlight.load_scene(folder / "scene.json"))
+    assert invlight.cache_folder("gbuffers") is None
 
 
 def test_a_repeat_fit_imports_neither_trimesh_nor_scipys_image_modules(tmp_path, folder):

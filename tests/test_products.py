@@ -38,6 +38,9 @@ CASES = [
     ("vertex_gl", "vertex", 1.6, 1.0, "linear"),
     ("extremes", "fragment", 1.3, 1.0, "linear"),
     ("orthographic", "vertex", None, 1.0, "huber"),
+    # In the slow set (each ~10-15 s of the default run): clipping in fragment mode, cauchy.
+    pytest.param("spot_sphere", "fragment", 1.3, 1.0, "linear", marks=pytest.mark.slow),
+    pytest.param("vertex_gl", "vertex", 1.6, 1.0, "cauchy", marks=pytest.mark.slow),
 ]
 
 

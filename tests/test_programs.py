@@ -27,12 +27,9 @@ class Static:
 
 
 @pytest.fixture
-def cache(tmp_path):
-    """JAX's compilation cache in tmp_path for the test (the programs go beside it)."""
-    before = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
-    yield tmp_path / "programs"
-    jax.config.update("jax_compilation_cache_dir", before)
+def cache(cache_on):
+    """The programs' folder of the test's own cache."""
+    return cache_on / "programs"
 
 
 def _counting():
@@ -92,14 +89,9 @@ def test_an_unreadable_program_is_traced_anew(cache, capfd):
     assert entry.read_bytes() != b"not a program"  # stored again
 
 
-def test_without_the_cache_nothing_is_written(tmp_path):
+def test_without_the_cache_nothing_is_written(tmp_path, cache_off):
     traces, fn = _counting()
-    before = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", None)
-    try:
-        assert float(Program(fn)(Static(1.0), jnp.ones(3), (jnp.asarray(1.0),) * 2)) == 4.0
-    finally:
-        jax.config.update("jax_compilation_cache_dir", before)
+    assert float(Program(fn)(Static(1.0), jnp.ones(3), (jnp.asarray(1.0),) * 2)) == 4.0
     assert len(traces) == 1 and not list(tmp_path.iterdir())
 
 
