@@ -42,7 +42,7 @@ class Counted:
     def __call__(self, v):
         self.calls += 1
         G, g, r = self.products(jnp.asarray(v), self.problem, jnp.asarray(0.0))
-        r = np.asarray(r)
+        r = fitters.flat_residuals(r)
         return np.asarray(G), np.asarray(g), 0.5 * float(r @ r)
 
 

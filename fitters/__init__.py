@@ -26,6 +26,7 @@ from ._params import with_values as with_values
 from ._problem import LOSSES as LOSSES
 from ._problem import Problem as Problem
 from ._problem import Residuals as Residuals
+from ._problem import flat_residuals as flat_residuals
 from ._problem import make_problem as make_problem
 from ._report import write_report as write_report
 from ._result import FitResult as FitResult

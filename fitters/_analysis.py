@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from ._problem import flat_residuals
 from ._programs import program
 
 __all__ = [
@@ -134,8 +135,9 @@ def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
 
 @program
 def value_gram(residuals, values, problem, smoothing):
-    """(JᵀJ, Jᵀr, r) of `residuals` (a Residuals) at `values`, with the spot's edge
-    smoothed by `smoothing` (degrees; 0 is GL's exact edge): `Residuals.gauss_newton`."""
+    """(JᵀJ, Jᵀr, r's three channels) of `residuals` (a Residuals) at `values`, with the
+    spot's edge smoothed by `smoothing` (degrees; 0 is GL's exact edge):
+    `Residuals.gauss_newton`."""
     return residuals.gauss_newton(values, problem, smoothing)
 
 
@@ -185,15 +187,16 @@ def analyse(residuals, values, problem, active, smoothing, resolution, names) ->
     params = residuals.params
     v = np.asarray(values, np.float64)
     G, _, r = value_gram(residuals, v, problem, np.asarray(smoothing, np.float64))
-    G, r = np.asarray(G), np.asarray(r)
+    G = np.asarray(G)
     cut = [k for k, p in enumerate(params) if p.field == "spot_cutoff"]
     if cut:
         # Everything but the cutoffs on GL's exact edge: the smoothed edge's tails light
         # pixels that no light reaches, and would make a colour seen nowhere look measured.
         G_exact, _, r = value_gram(residuals, v, problem, np.asarray(0.0))
-        G_exact, r = np.array(G_exact), np.asarray(r)
+        G_exact = np.array(G_exact)
         G_exact[cut, :], G_exact[:, cut] = G[cut, :], G[:, cut]
         G = G_exact
+    r = flat_residuals(r)
     active = list(active)
     G, rss, m = G[np.ix_(active, active)], float(r @ r), r.size
     # Parameters that become undetermined only at the solution (e.g. a highlight fitted away).

@@ -34,21 +34,29 @@ __all__ = [
     "Residuals",
     "clips_at_one",
     "make_problem",
+    "flat_residuals",
+    "per_view",
     "residuals",
     "split_views",
+    "sum_of_squares",
 ]
 
 LOSSES = ("linear", "huber", "cauchy")
 
 
 class Problem(eqx.Module):
-    """The constant arrays of a fit (jit arguments, not baked-in constants)."""
+    """The constant arrays of a fit (jit arguments, not baked-in constants).
+
+    The pixels of every view are joined, view by view (each view's in its G-buffer's
+    order): the residuals are computed over all of them at once, and joining them in
+    each evaluation would cost a fifth of it."""
 
     frames: Frames
-    observed: list[jax.Array]  # (K, 3) per view
-    censored: list[jax.Array]  # (K, 3) bool per view
-    weights: list[jax.Array]  # () sqrt of each view's weight
-    pixels: list[jax.Array]  # (K,) per view: the flat pixel index (row * W + column)
+    observed: jax.Array  # (K, 3) over all views
+    censored: jax.Array  # (K, 3) bool
+    weight: jax.Array  # (K,) the sqrt of each pixel's view weight
+    weights: list[jax.Array]  # () the sqrt of each view's weight
+    pixels: list[jax.Array]  # (K_i,) per view: the flat pixel index (row * W + column)
     # Per chunk of `frames`: in vertex mode, which vertex pairs its pixels blend (`Pairs`),
     # for the Gauss-Newton products in vertex space; None in fragment mode.
     pairs: list[Pairs | None]
@@ -112,10 +120,10 @@ class Pairs(eqx.Module):
         )
 
     def transpose(self, x, m: int):
-        """Wᵀ x: pixel values (K, 3) summed onto the m vertices they blend, (m, 3)."""
-        out = jnp.zeros((m, x.shape[1]), x.dtype)
+        """Wᵀ x: pixel values x (K,) summed onto the m vertices they blend, (m,)."""
+        out = jnp.zeros(m, x.dtype)
         for i, w in zip(self.corners, self.weights):
-            out = out.at[i].add(w[:, None] * x, mode="promise_in_bounds")
+            out = out.at[i].add(w * x, mode="promise_in_bounds")
         return out
 
     def gram(self, d, pixels=None):
@@ -128,12 +136,14 @@ class Pairs(eqx.Module):
         return jax.ops.segment_sum(values, pair.reshape(-1), self.a.shape[0])
 
     def linear_gram(self, a, w):
-        """M for the derivatives a (K, 3) of the linear loss's residuals, which are the view
-        weights w (K,) but at the censored pixels: `base` plus their difference there."""
+        """M (P, 3) for the derivatives a (three (K,) channels) of the linear loss's
+        residuals, which are the view weights w (K,) but at the censored pixels: `base`
+        plus their difference there."""
         if self.censored.shape[0] == 0:
             return jnp.broadcast_to(self.base[:, None], (self.base.shape[0], 3))
         c = self.censored
-        return self.base[:, None] + self.gram(a[c] ** 2 - (w[c] ** 2)[:, None], c)
+        d = jnp.stack([x[c] ** 2 - w[c] ** 2 for x in a], axis=1)  # (C, 3): a few pixels
+        return self.base[:, None] + self.gram(d, c)
 
     def quadratic(self, M, J):
         """J M Jᵀ (n_b, n_b) for vertex tangents J (n_b, m) and M's entries (P,): H + Hᵀ
@@ -197,14 +207,24 @@ def make_problem(
         k &= opaque
         keep.append(k)
         pixels.append(_device(np.asarray(gb.pixel)[k], np.int32))
-        observed.append(_device(obs[k], dtype))
-        censored.append(_device((obs[k] >= 1.0) & clips_at_one(scene, i), bool))
+        observed.append(obs[k])
+        censored.append((obs[k] >= 1.0) & clips_at_one(scene, i))
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     frames = prepare(scene, mode, dtype, gbufs, keep)
-    weights = [_device(np.sqrt(w), dtype) for w in weights]
-    pairs = _pairs(frames, keep, weights, censored)
-    return Problem(frames, observed, censored, weights, pixels, pairs)
+    root = np.sqrt(np.asarray(weights, np.float64))
+    weight = np.repeat(root, [len(o) for o in observed])
+    censored = np.concatenate(censored)
+    pairs = _pairs(frames, weight, censored)
+    return Problem(
+        frames,
+        _device(np.concatenate(observed), dtype),
+        _device(censored, bool),
+        _device(weight, dtype),
+        [_device(w, dtype) for w in root],
+        pixels,
+        pairs,
+    )
 
 
 def _device(x, dtype) -> jax.Array:
@@ -213,11 +233,11 @@ def _device(x, dtype) -> jax.Array:
     return jax.device_put(np.asarray(x, jax.dtypes.canonicalize_dtype(dtype)))
 
 
-def _pairs(frames: Frames, keep, weights, censored) -> list[Pairs | None]:
-    """Each chunk's `Pairs` (vertex mode) or None (fragment mode).  A chunk's pixels are
-    consecutive in the views' order."""
-    w = np.concatenate([np.full(int(k.sum()), float(x)) for k, x in zip(keep, weights)])
-    cens = np.concatenate([np.asarray(c).any(axis=1) for c in censored])
+def _pairs(frames: Frames, w, censored) -> list[Pairs | None]:
+    """Each chunk's `Pairs` (vertex mode) or None (fragment mode), given each pixel's
+    sqrt view weight `w` (K,) and `censored` (K, 3).  A chunk's pixels are consecutive
+    in the views' order."""
+    cens = censored.any(axis=1)
     found, start = [], 0
     for chunk in frames.chunks:
         if chunk.corners is None:
@@ -230,15 +250,30 @@ def _pairs(frames: Frames, keep, weights, censored) -> list[Pairs | None]:
     return found
 
 
+def per_view(problem: Problem, x) -> list[np.ndarray]:
+    """`x` (K, ...) over all of the problem's pixels, split into its views'."""
+    return np.split(np.asarray(x), np.cumsum([len(p) for p in problem.pixels])[:-1])
+
+
 def split_views(problem: Problem, r) -> list[np.ndarray]:
     """The flat vector of `residuals` (linear loss) as one (K_i, 3) array per view, without
     the views' weights (NaN for a view of weight 0)."""
-    r = np.asarray(r, np.float64).reshape(-1, 3)
-    per_view = np.split(r, np.cumsum([len(o) for o in problem.observed])[:-1])
+    views = per_view(problem, np.asarray(r, np.float64).reshape(-1, 3))
     return [
         v / float(w) if float(w) > 0 else np.full_like(v, np.nan)
-        for v, w in zip(per_view, problem.weights)
+        for v, w in zip(views, problem.weights)
     ]
+
+
+def sum_of_squares(channels) -> float:
+    """The residuals' sum of squares from their three channels (`Residuals.gauss_newton`)."""
+    return float(sum(np.dot(c, c) for c in (np.asarray(x, np.float64) for x in channels)))
+
+
+def flat_residuals(channels) -> np.ndarray:
+    """The flat residual vector (channel-minor, as `residuals` gives it) from the three
+    channels' (K,) residuals that `Residuals.gauss_newton` gives."""
+    return np.stack([np.asarray(c, np.float64) for c in channels], axis=1).reshape(-1)
 
 
 def _robust(r, loss: str, scale: float):
@@ -271,26 +306,17 @@ def residuals(
     # Channel by channel over all views at once (the shading's own layout), interleaved
     # once at the end: per-view pieces cost more than the shading in a Jacobian pass.
     channels = shade_frames_soa(material, lights, light_model, problem.frames, spot_smoothing)
-    joined = _joined(problem)
     return _interleave(
-        [_residual(joined, c, pred, loss, loss_scale) for c, pred in enumerate(channels)]
+        [_residual(problem, c, pred, loss, loss_scale) for c, pred in enumerate(channels)]
     )
 
 
-def _joined(problem: Problem):
-    """(observed (K, 3), censored (K, 3), sqrt weight (K,)) over all views."""
-    join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
-    w = [jnp.broadcast_to(w, (len(o),)) for w, o in zip(problem.weights, problem.observed)]
-    return join(problem.observed), join(problem.censored), join(w)
-
-
-def _residual(joined, c: int, pred, loss: str, loss_scale: float):
-    """Channel c's residuals (K,) over all views from its predictions (K,), given
-    `_joined(problem)`: weighted, censored, robust.  Elementwise in `pred`."""
-    obs, cens, w = joined
-    r = pred - obs[:, c]
-    r = jnp.where(cens[:, c], jnp.minimum(r, 0), r)
-    return _robust(w * r, loss, loss_scale)
+def _residual(problem: Problem, c: int, pred, loss: str, loss_scale: float):
+    """Channel c's residuals (K,) over all views from its predictions (K,): weighted,
+    censored, robust.  Elementwise in `pred`."""
+    r = pred - problem.observed[:, c]
+    r = jnp.where(problem.censored[:, c], jnp.minimum(r, 0), r)
+    return _robust(problem.weight * r, loss, loss_scale)
 
 
 def _interleave(channels):
@@ -331,7 +357,9 @@ class Residuals(eqx.Module):
         return f"{treedef} {values} {names} {self.loss} {self.loss_scale!r}"
 
     def gauss_newton(self, values, problem: Problem, spot_smoothing=None):
-        """(JᵀJ, Jᵀr, r) at `values`, J the Jacobian of the residuals in the values.
+        """(JᵀJ, Jᵀr, r) at `values`, J the Jacobian of the residuals in the values, r as
+        its three channels (K,) (`flat_residuals` makes the flat vector: interleaving it
+        here would cost a tenth of the evaluation).
 
         Only the shaded points are differentiated: the pixels in fragment mode, the
         vertices in vertex mode (often 5-10x fewer), whose tangents reach the pixels only
@@ -354,9 +382,9 @@ class Residuals(eqx.Module):
         # The pixels: per chunk, per channel; r and its derivative a, elementwise.
         preds = [blend(c, p) for c, p in zip(problem.frames.chunks, points)]
         join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
-        r, a, joined = [], [], _joined(problem)
+        r, a = [], []
         for c in range(3):
-            post = lambda x, c=c: _residual(joined, c, x, self.loss, self.loss_scale)  # noqa: E731
+            post = lambda x, c=c: _residual(problem, c, x, self.loss, self.loss_scale)  # noqa: E731
             pred = join([p[c] for p in preds])
             rc, ac = jax.jvp(post, (pred,), (jnp.ones_like(pred),))
             r.append(rc)
@@ -370,12 +398,11 @@ class Residuals(eqx.Module):
             ak = [x[start : start + k] for x in a]
             rk = [x[start : start + k] for x in r]
             if pairs is not None:  # vertex: back to the vertices through Wᵀ
-                a3 = jnp.stack(ak, axis=1)  # (k, 3)
-                back = pairs.transpose(a3 * jnp.stack(rk, axis=1), m)
+                back = [pairs.transpose(x * y, m) for x, y in zip(ak, rk)]
                 if self.loss == "linear":
-                    M = pairs.linear_gram(a3, joined[2][start : start + k])
+                    M = pairs.linear_gram(ak, problem.weight[start : start + k])
                 else:
-                    M = pairs.gram(a3 * a3)
+                    M = pairs.gram(jnp.stack([x * x for x in ak], axis=1))
             # Per channel, the tangents (n_c, m) of the parameters that reach it (a colour
             # reaches only its own), one array each: one product each for G and g.
             index, J = [], []
@@ -395,13 +422,13 @@ class Residuals(eqx.Module):
                     products.append((A @ A.T, A @ (ak[c] * rk[c])))
             else:
                 products = [
-                    (pairs.quadratic(M[:, c], Jc), Jc @ back[:, c]) for c, Jc in enumerate(J)
+                    (pairs.quadratic(M[:, c], Jc), Jc @ back[c]) for c, Jc in enumerate(J)
                 ]
             for idx, (Gc, gc) in zip(index, products):
                 G = G.at[idx[:, None], idx[None, :]].add(Gc)
                 g = g.at[idx].add(gc)
             start += k
-        return G, g, _interleave(r)
+        return G, g, tuple(r)
 
 
 def _reaching(channels, c: int) -> list[int]:

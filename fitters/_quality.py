@@ -304,18 +304,17 @@ def assess_problem(scene, problem, r, n_params: int = 0) -> Assessment:
     """`assess` of a fit's residuals `r` (the flat, linear-loss vector of `residuals` on
     `problem`, every covered pixel) against each view's `noise_floor`; views are named
     "views[i] (image)"."""
-    from ._problem import split_views
+    from ._problem import per_view, split_views
 
     residuals = split_views(problem, r)
-    floors = [noise_floor(scene, i, np.asarray(o)) for i, o in enumerate(problem.observed)]
+    observed = per_view(problem, problem.observed)
+    floors = [noise_floor(scene, i, o) for i, o in enumerate(observed)]
     names = [f"views[{i}] ({v.image})" for i, v in enumerate(scene.views)]
     pixels = [np.asarray(p) for p in problem.pixels]
     widths = [v.width for v in scene.views]
     result = assess(residuals, floors, names, pixels=pixels, widths=widths, n_params=n_params)
-    for stats, view, observed, r, pixel in zip(
-        result.views, scene.views, problem.observed, residuals, pixels
-    ):
-        stats.update(image_metrics(np.asarray(observed), r, pixel, view.width, view.height))
+    for stats, view, obs, r, pixel in zip(result.views, scene.views, observed, residuals, pixels):
+        stats.update(image_metrics(obs, r, pixel, view.width, view.height))
     return result
 
 

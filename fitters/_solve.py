@@ -34,7 +34,7 @@ import optimistix as optx
 
 from ._analysis import value_gram
 from ._params import Parameter, records
-from ._problem import Residuals, residuals
+from ._problem import Residuals, residuals, sum_of_squares
 from ._programs import program
 from ._result import Status
 from ._solvers import HessianForm, make_solver
@@ -336,11 +336,11 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         # To z: v = v(u), u = u0 + d z, so J_z = J_v diag(dv/du d) over the moving scalars.
         scale = (space.dvalue_du(at) * d)[moving]
         rows = np.asarray(space.active)[moving]
-        r = np.asarray(r, np.float64)
         grad = scale * np.asarray(g, np.float64)[rows]
         hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
         cast = lambda x: np.asarray(x, dtype)  # noqa: E731
-        state = _advance(stage.solver, state, cast(0.5 * (r @ r)), cast(grad), cast(hessian))
+        f = 0.5 * sum_of_squares(r)
+        state = _advance(stage.solver, state, cast(f), cast(grad), cast(hessian))
         cost = float(state.f_info.f)  # (waits for the step)
         done, result = bool(state.terminate), state.result
         seconds = time.perf_counter() - t0

@@ -16,6 +16,7 @@ import numpy as np
 
 from ._analysis import column_norms, find_gauges, gauge_warning, value_gram
 from ._params import COLOUR_FIELDS
+from ._problem import sum_of_squares
 from ._solve import SPOT_SCHEDULE, values_of
 
 __all__ = ["Start", "start"]
@@ -50,8 +51,7 @@ def start(scene, params, residuals, problem) -> Start:
         # The costs on GL's exact edge, from the products (not a program of their own:
         # compiling one cost more than the two evaluations).
         def rss(v):
-            _, _, r = value_gram(residuals, v, problem, np.asarray(0.0))
-            return float(np.sum(np.square(r)))
+            return sum_of_squares(value_gram(residuals, v, problem, np.asarray(0.0))[2])
 
         if rss(v_try) < rss(v):
             u[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
