@@ -277,6 +277,5 @@ def _result(
         stats,
         warnings,
         analysis.correlation,
-        solution.result,
         list(solution.costs),
     )

@@ -421,9 +421,7 @@ class Residuals(eqx.Module):
                     A = J[c] * ak[c][None, :]
                     products.append((A @ A.T, A @ (ak[c] * rk[c])))
             else:
-                products = [
-                    (pairs.quadratic(M[:, c], Jc), Jc @ back[c]) for c, Jc in enumerate(J)
-                ]
+                products = [(pairs.quadratic(M[:, c], Jc), Jc @ back[c]) for c, Jc in enumerate(J)]
             for idx, (Gc, gc) in zip(index, products):
                 G = G.at[idx[:, None], idx[None, :]].add(Gc)
                 g = g.at[idx].add(gc)

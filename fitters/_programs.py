@@ -45,25 +45,22 @@ _COMPILER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="invlight-compi
 
 class Program:
     """`fn(residuals, *args)` compiled per structure: `residuals` static, described by its
-    `key()` (a `Residuals`, or a solver: `HessianForm`), `args` pytrees whose arrays are
-    the program's inputs.  Calls with the structure of an earlier call run its compiled
-    program."""
+    `key()` (a `Residuals`, or a solver: `LeastSquares`), `args` pytrees whose arrays are
+    the program's inputs; it returns a pytree of plain containers (tuples, lists) of
+    arrays.  Calls with the structure of an earlier call run its compiled program."""
 
-    def __init__(self, fn, like: int | None = None):
+    def __init__(self, fn):
         self.fn = fn
-        self.like = like
         self.name = fn.__name__
-        self._compiled: OrderedDict = OrderedDict()  # key -> Future of compiled, the 64 newest
-        self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, Future), 8
+        # key -> (the exported program, the Future of its compiled code), the 64 newest
+        self._compiled: OrderedDict = OrderedDict()
+        self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, entry), 8
         self._lock = threading.Lock()  # (fits in threads of one process share the memos)
         functools.update_wrapper(self, fn)
 
     def __call__(self, residuals, *args):
         leaves, compiled = self.compiled(residuals, *args)
-        out = compiled(*leaves)
-        if self.like is None:
-            return out
-        return jax.tree.unflatten(jax.tree.structure(args[self.like]), out)
+        return compiled(*leaves)
 
     def compiled(self, residuals, *args):
         """(the arrays of `args`, the program that takes them), built on first use.
@@ -77,10 +74,22 @@ class Program:
 
     def prepare(self, residuals, *args) -> tuple[list, Future]:
         """(the arrays of `args`, the program that takes them as a Future): traced (or
-        loaded) and lowered now, compiled on a worker thread.  The program of an earlier
-        call is found by its residual object (kept alive with the entry, so that its id
-        stays its own), the arguments' structure, their non-array leaves and the arrays'
-        shapes and dtypes: no hashing of descriptions per call."""
+        loaded) and lowered now, compiled on a worker thread."""
+        leaves, (_, future) = self._entry(residuals, args)
+        return leaves, future
+
+    def output_shapes(self, residuals, *args):
+        """The shapes and dtypes of what the program returns for `args` (a pytree of
+        `jax.ShapeDtypeStruct`), from its traced or loaded program: nothing is run."""
+        _, (exported, _) = self._entry(residuals, args)
+        return jax.tree.unflatten(exported.out_tree, exported.out_avals)
+
+    def _entry(self, residuals, args):
+        """(the arrays of `args`, (the exported program, the Future of its compiled code)).
+        The program of an earlier call is found by its residual object (kept alive with
+        the entry, so that its id stays its own), the arguments' structure, their
+        non-array leaves and the arrays' shapes and dtypes: no hashing of descriptions per
+        call."""
         flat, treedef = jax.tree.flatten(args)
         is_array = [eqx.is_array(x) for x in flat]
         leaves = [x for x, a in zip(flat, is_array) if a]
@@ -99,23 +108,23 @@ class Program:
             d_treedef = jax.tree.structure(dynamic)
             key = self.key(residuals, static, d_treedef, leaves)
             with self._lock:
-                future = self._compiled.get(key)
-            if future is None:
+                entry = self._compiled.get(key)
+            if entry is None:
                 exported = self._exported(key, residuals, static, d_treedef, leaves)
                 # Lowered here: JAX's settings (x64) are the calling thread's.
-                future = _COMPILER.submit(jax.jit(exported.call).lower(*leaves).compile)
-            found = (residuals, future)
+                entry = (exported, _COMPILER.submit(jax.jit(exported.call).lower(*leaves).compile))
+            found = (residuals, entry)
             with self._lock:
-                _put(self._compiled, key, future)
+                _put(self._compiled, key, entry)
                 _put(self._recent, fast, found, size=8)  # (each holds its residual, a scene)
         return leaves, found[1]
 
     def _forget(self, future: Future) -> None:
         """Drop a program whose compile failed, so that a later call tries again."""
         with self._lock:
-            for key in [k for k, f in self._compiled.items() if f is future]:
+            for key in [k for k, (_, f) in self._compiled.items() if f is future]:
                 del self._compiled[key]
-            for key in [k for k, (_, f) in self._recent.items() if f is future]:
+            for key in [k for k, (_, (_, f)) in self._recent.items() if f is future]:
                 del self._recent[key]
 
     def key(self, residuals, static, treedef, leaves) -> str:
@@ -143,10 +152,7 @@ class Program:
                 print(f"warning: {path}: unreadable ({e}); removed, tracing anew", file=sys.stderr)
 
         def flat(*xs):
-            out = self.fn(residuals, *eqx.combine(jax.tree.unflatten(treedef, xs), static))
-            # An output of `args[like]`'s structure leaves as its arrays (a serialized
-            # program holds only plain containers), rebuilt by `__call__`.
-            return out if self.like is None else jax.tree.leaves(out)
+            return self.fn(residuals, *eqx.combine(jax.tree.unflatten(treedef, xs), static))
 
         shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
         exported = jax.export.export(jax.jit(flat))(*shapes)
@@ -162,12 +168,9 @@ def _put(cache: OrderedDict, key, value, size: int = 64) -> None:
         cache.popitem(last=False)
 
 
-def program(fn=None, *, like: int | None = None):
-    """The decorator: `fn` as a `Program`; `like=i`: it returns a pytree of the structure
-    of its argument i after the first (a solver's state)."""
-    if fn is None:
-        return lambda f: Program(f, like)
-    return Program(fn, like)
+def program(fn):
+    """The decorator: `fn` as a `Program`."""
+    return Program(fn)
 
 
 def _keep(path: Path, data: bytes) -> None:

@@ -81,7 +81,6 @@ class FitResult:
     stats: Stats
     warnings: list[str]
     correlation: np.ndarray | None = None
-    result: object = None  # the optimistix RESULTS code of the last solve
     history: list[float] = dataclasses.field(default_factory=list)  # cost after each step
 
     @property

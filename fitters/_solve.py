@@ -5,7 +5,7 @@ d (from the start) gives every column of the starting Jacobian unit norm: the so
 parameters of one size.  It runs as a Python loop of compiled steps, so that it reports
 progress and stops cleanly on Ctrl-C with the best point so far.
 
-The least-squares solvers (`HessianForm`) get each trial point's Gauss-Newton products
+The least-squares solvers (`LeastSquares`) get each trial point's Gauss-Newton products
 from `value_gram`, the one compiled function of the residuals' Jacobian in the
 parameters' own values that the start and the analysis use too; the chain rule to z
 (dv/du d, a diagonal) is applied on the host.  The minimisers (BFGS, Adam) run as
@@ -30,14 +30,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ._analysis import value_gram
 from ._params import Parameter, records
 from ._problem import Residuals, residuals, sum_of_squares
 from ._programs import program
 from ._result import Status
-from ._solvers import HessianForm, make_solver
+from ._solvers import LeastSquares, make_solver
 
 __all__ = [
     "SPOT_SCHEDULE",
@@ -47,7 +46,6 @@ __all__ = [
     "plan",
     "prepare_steps",
     "solve",
-    "succeeded",
 ]
 
 SPOT_SCHEDULE = (4.0, 1.0, 0.25, 0.0625, 0.0)
@@ -132,7 +130,6 @@ class Search:
 class Solution:
     u: np.ndarray  # the active scalars' unconstrained values at the end
     status: Status
-    result: object  # optimistix's RESULTS of the last solve
     costs: tuple[float, ...]  # after each step
     step_seconds: tuple[float, ...]
     seconds: float  # in the solver's steps
@@ -178,7 +175,7 @@ def solve(settings: Settings, space: Space, stages, u, d, problems, report) -> S
     (step counted over all stages)."""
     u = np.array(u, np.float64)
     costs, times, seconds = [], [], 0.0
-    status, result = Status.max_steps, optx.RESULTS.successful
+    status = Status.max_steps
     resolution = np.zeros(len(u))
     for stage in stages:
         if isinstance(stage, Search):
@@ -195,11 +192,11 @@ def solve(settings: Settings, space: Space, stages, u, d, problems, report) -> S
             run = run_stage(
                 settings, space, stage, u, d, problems[stage.level], limit, report, len(costs)
             )
-            u, status, result = run.u, run.status, run.result
+            u, status = run.u, run.status
             costs += run.costs
             times += run.step_seconds
             seconds += run.seconds
-            if status is not Status.converged or not isinstance(stage.solver, HessianForm):
+            if status is not Status.converged or not isinstance(stage.solver, LeastSquares):
                 break
             stuck = held_by_bounds(space, stage, u, problems[stage.level], settings.jdtype)
             if not stuck:
@@ -212,7 +209,7 @@ def solve(settings: Settings, space: Space, stages, u, d, problems, report) -> S
                 u[k] = p.to_unconstrained(p.to_value(u[k]))
         if status is Status.interrupted:
             break
-    return Solution(u, status, result, tuple(costs), tuple(times), seconds, resolution)
+    return Solution(u, status, tuple(costs), tuple(times), seconds, resolution)
 
 
 def held_by_bounds(space: Space, stage: Run, u, problem, dtype) -> list[int]:
@@ -235,9 +232,9 @@ def run_stage(
 ) -> Solution:
     """One solver run from u: a Solution of this stage alone (no resolution)."""
     moving = list(stage.moving)
-    steps = _least_squares_steps if isinstance(stage.solver, HessianForm) else _minimiser_steps
+    steps = _least_squares_steps if isinstance(stage.solver, LeastSquares) else _minimiser_steps
     costs, times = [], []
-    status, result = Status.max_steps, optx.RESULTS.successful
+    status = Status.max_steps
     at = u  # where the stage is now
     # The best point of the stage, and whether it has settled: an improving step that
     # moves no value by more than SETTLED * rtol of itself ends the solve (in z it may
@@ -250,9 +247,7 @@ def run_stage(
     lowest, since = math.inf, 0
     t0 = time.perf_counter()
     try:
-        for z, cost, size, done, result, seconds in steps(
-            settings, space, stage, u, d, problem, limit
-        ):
+        for z, cost, size, done, ok, seconds in steps(settings, space, stage, u, d, problem, limit):
             costs.append(cost)
             times.append(seconds)
             at = _moved(u, moving, d, z)
@@ -266,20 +261,20 @@ def run_stage(
                 best_cost, best_u, best_values = cost, at, values
             report(stage.name, before + len(costs), cost, size)
             if done:
-                status = Status.converged if succeeded(result) else Status.failed
+                status = Status.converged if ok else Status.failed
                 break
             if settled and len(costs) > 1:
                 status = Status.converged
                 break
             since = 0 if cost < lowest * (1 - stage.solver.rtol) else since + 1
             lowest = min(lowest, cost)
-            if isinstance(stage.solver, HessianForm) and since >= STALL:
+            if isinstance(stage.solver, LeastSquares) and since >= STALL:
                 status = Status.converged
                 break
     except KeyboardInterrupt:
         at, status = best_u, Status.interrupted
     seconds = time.perf_counter() - t0
-    return Solution(at, status, result, tuple(costs), tuple(times), seconds, None)
+    return Solution(at, status, tuple(costs), tuple(times), seconds, None)
 
 
 def _moved(u, moving, d, z) -> np.ndarray:
@@ -288,17 +283,37 @@ def _moved(u, moving, d, z) -> np.ndarray:
     return out
 
 
-# --- the least-squares solvers: products from value_gram, steps from HessianForm ----------
+# --- the least-squares solvers: products from value_gram, steps from LeastSquares --------
 
 
-@eqx.filter_jit
-def _init(solver: HessianForm, y):
-    return _cast_floats(solver.init(y), y.dtype)
+@program
+def _first_state(solver: LeastSquares, y):
+    """The solver's state before its first trial, which is y itself: `_flat`."""
+    return _flat(solver.form().init(y), y.dtype)
 
 
-@program(like=0)
-def _advance(solver: HessianForm, state, f, grad, hessian):
-    return _cast_floats(solver.advance(state, f, grad, hessian), state.y.dtype)
+@program
+def _advance(solver: LeastSquares, state, f, grad, hessian):
+    """The step after the products (f, grad, hessian) at the trial point of `state` (the
+    arrays of a state, as `_first_state` and `_advance` give them): `_flat`."""
+    form = solver.form()
+    shaped = lambda x: isinstance(x, jax.ShapeDtypeStruct)  # noqa: E731
+    dynamic, static = eqx.partition(eqx.filter_eval_shape(form.init, grad), shaped)
+    state = eqx.combine(jax.tree.unflatten(jax.tree.structure(dynamic), state), static)
+    return _flat(form.advance(state, f, grad, hessian), grad.dtype)
+
+
+def _flat(state, dtype):
+    """(the arrays of optimistix's `state`, and what the host reads of it: (the accepted
+    point y, the next trial, the accepted cost, whether to stop, whether optimistix's
+    result is success)).  The host holds a state as its arrays alone, so that a fit whose
+    programs are kept runs its steps without importing optimistix."""
+    import optimistix as optx  # (tracing only)
+
+    state = _cast_floats(state, dtype)
+    read = state.y, state.y_eval, state.f_info.f, state.terminate
+    ok = state.result == optx.RESULTS.successful
+    return jax.tree.leaves(eqx.filter(state, eqx.is_array)), (*read, ok)
 
 
 def prepare_steps(settings: Settings, space: Space) -> None:
@@ -306,31 +321,28 @@ def prepare_steps(settings: Settings, space: Space) -> None:
     thread: a first fit compiles them while its products compile (`Program.prepare`)."""
     dtype = settings.jdtype
     for stage in plan(settings, space):
-        if isinstance(stage, Run) and isinstance(stage.solver, HessianForm):
+        if isinstance(stage, Run) and isinstance(stage.solver, LeastSquares):
             n = len(stage.moving)
-            state = _init(stage.solver, np.zeros(n, dtype))
+            y = np.zeros(n, dtype)
+            _first_state.prepare(stage.solver, y)
+            shapes, _ = _first_state.output_shapes(stage.solver, y)
+            state = [np.zeros(x.shape, x.dtype) for x in shapes]
             zeros = np.zeros((), dtype), np.zeros(n, dtype), np.zeros((n, n), dtype)
             _advance.prepare(stage.solver, state, *zeros)
 
 
-def succeeded(result) -> bool:
-    """Whether optimistix's `result` is success, judged on the host (its own comparison
-    is a small compiled program: ~50 ms on a first run)."""
-    return optx.RESULTS[result] == optx.RESULTS[optx.RESULTS.successful]
-
-
 def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limit):
-    """Up to `limit` steps of a HessianForm solver from z = 0, yielding after each (z, the
-    accepted point's cost, the largest change of z, done, optimistix's result, seconds)."""
+    """Up to `limit` steps of a LeastSquares solver from z = 0, yielding after each (z, the
+    accepted point's cost, the largest change of z, done, whether optimistix's result is
+    success, seconds)."""
     moving = list(stage.moving)
     dtype = settings.jdtype
     smoothing = np.asarray(stage.width if stage.smoothed else 0.0, dtype)
-    state = _init(stage.solver, np.zeros(len(moving), dtype))
+    state, (_, y_eval, *_) = _first_state(stage.solver, np.zeros(len(moving), dtype))
     z = np.zeros(len(moving))
     for _ in range(limit):
         t0 = time.perf_counter()
-        z_eval = np.asarray(state.y_eval, np.float64)
-        at = _moved(u, moving, d, z_eval)
+        at = _moved(u, moving, d, np.asarray(y_eval, np.float64))
         values = np.asarray(space.values_at(at), dtype)
         G, g, r = value_gram(space.residuals, values, problem, smoothing)
         # To z: v = v(u), u = u0 + d z, so J_z = J_v diag(dv/du d) over the moving scalars.
@@ -340,14 +352,15 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
         cast = lambda x: np.asarray(x, dtype)  # noqa: E731
         f = 0.5 * sum_of_squares(r)
-        state = _advance(stage.solver, state, cast(f), cast(grad), cast(hessian))
-        cost = float(state.f_info.f)  # (waits for the step)
-        done, result = bool(state.terminate), state.result
+        state, (y, y_eval, cost, done, ok) = _advance(
+            stage.solver, state, cast(f), cast(grad), cast(hessian)
+        )
+        cost = float(cost)  # (waits for the step)
         seconds = time.perf_counter() - t0
-        z_new = np.asarray(state.y, np.float64)
+        z_new = np.asarray(y, np.float64)
         size = float(np.max(np.abs(z_new - z))) if len(z) else 0.0
         z = z_new
-        yield z, cost, size, done, result, seconds
+        yield z, cost, size, bool(done), bool(ok), seconds
 
 
 # --- the minimisers (BFGS, Adam): optimistix steps of the cost in z -----------------------
@@ -411,11 +424,14 @@ def _cast_floats(tree, dtype):
 @eqx.filter_jit
 def _step(solver, objective, z, state, args):
     """One minimiser step; compiled once per (solver, objective, shapes)."""
+    import optimistix as optx
+
     options, tags = {}, frozenset()
     z, state, _ = solver.step(objective, z, args, options, state, tags)
     state = _cast_floats(state, z.dtype)
     done, result = solver.terminate(objective, z, args, options, state, tags)
-    return z, state, done, result, state.f_info.f if hasattr(state, "f_info") else state.f
+    ok = result == optx.RESULTS.successful
+    return z, state, done, ok, state.f_info.f if hasattr(state, "f_info") else state.f
 
 
 # By solver, objective and shapes: the cost's shape and the static parts of the
@@ -453,6 +469,8 @@ def _optimistix_init(solver, objective, z0, args):
 
 
 def _optimistix_steps(solver, objective, z0, args, limit):
+    import optimistix as optx
+
     state = _optimistix_init(solver, objective, z0, args)
     # optax's Adam raises a float to its int32 step count, which strict promotion refuses.
     if isinstance(solver, optx.OptaxMinimiser):
@@ -463,12 +481,12 @@ def _optimistix_steps(solver, objective, z0, args, limit):
     for _ in range(limit):
         t0 = time.perf_counter()
         with promotion:
-            z_new, state, done, result, cost = _step(solver, objective, z, state, args)
+            z_new, state, done, ok, cost = _step(solver, objective, z, state, args)
         cost = float(cost)  # (waits for the step)
         seconds = time.perf_counter() - t0
         size = float(np.max(np.abs(np.asarray(z_new) - np.asarray(z))))
         z = z_new
-        yield z, cost, size, bool(done), result, seconds
+        yield z, cost, size, bool(done), bool(ok), seconds
 
 
 # --- the cutoff's search ------------------------------------------------------------------

@@ -4,10 +4,10 @@ Levenberg-Marquardt, Dogleg and Gauss-Newton are optimistix's own descents and s
 (`DampedNewtonDescent` or `DoglegDescent` or `NewtonDescent`, with `ClassicalTrustRegion`
 or a unit `LearningRate`), exactly as optimistix composes them, driven through the
 Hessian form of the least-squares problem: the Gauss-Newton Hessian JᵀJ (n x n), the
-gradient Jᵀr and the cost of each trial point come from one compiled function (`gram`,
-one forward-mode pass yielding the residuals and the Jacobian's rows together), the same
-one the fit's start and analysis use; the step itself is a Cholesky factorisation of an
-n x n matrix (`HessianForm.advance`, compiled once per size).  optimistix's own
+gradient Jᵀr and the cost of each trial point come from one compiled function
+(`value_gram`), the same one the fit's start and analysis use; the step itself is a
+Cholesky factorisation of an n x n matrix (`HessianForm.advance`, `fitters._hessian`,
+compiled once per size and kept with the fit's other programs).  optimistix's own
 least-squares form instead factorises the augmented (m + n) x n Jacobian by QR at every
 step, which at image sizes (m in the millions) costs more than the Jacobian itself.
 
@@ -17,183 +17,51 @@ of J to unit norm first, which is what makes it harmless here.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from collections.abc import Callable
-
-import equinox as eqx
-import jax
-import jax.numpy as jnp
-import lineax as lx
-import optimistix as optx
 
 from invlight import InvlightError
 
-__all__ = ["MINIMISERS", "SOLVERS", "HessianForm", "make_solver"]
+__all__ = ["LEAST_SQUARES", "MINIMISERS", "SOLVERS", "LeastSquares", "make_solver"]
 
 SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
+LEAST_SQUARES = ("lm", "dogleg", "gn")  # driven through the Hessian form
 MINIMISERS = ("bfgs", "adam")  # minimise the cost as a scalar
+
+
+@dataclasses.dataclass(frozen=True)
+class LeastSquares:
+    """A least-squares solver (one of LEAST_SQUARES) by its name and tolerances: what its
+    compiled steps depend on (`key`, `fitters._programs`).  `form()` builds it, importing
+    optimistix and lineax (0.3-0.4 s): only when its step has to be traced."""
+
+    name: str
+    rtol: float
+    atol: float
+
+    def key(self) -> str:
+        return f"{self.name} {self.rtol!r} {self.atol!r}"
+
+    def form(self):
+        from ._hessian import hessian_form
+
+        return hessian_form(self.name, self.rtol, self.atol)
 
 
 # One object per configuration (the compiled steps are keyed by it), a bounded number.
 @functools.lru_cache(maxsize=64)
 def make_solver(name: str, rtol: float, atol: float, learning_rate: float = 1e-2):
-    """The solver `name` (one of SOLVERS) with the given tolerances."""
-    if name == "lm":
-        return HessianForm(
-            rtol,
-            atol,
-            optx.DampedNewtonDescent(lx.Cholesky()),
-            optx.ClassicalTrustRegion(),
-            # Damping λ = 1/100 of JᵀJ's unit diagonal at first (the fit scales J's columns
-            # to unit norm), not optimistix's 1: 10 steps instead of 16 on spot_sphere.
-            initial_step_size=100,
-            name=name,
-        )
-    if name == "dogleg":
-        return HessianForm(
-            rtol, atol, optx.DoglegDescent(lx.Cholesky()), optx.ClassicalTrustRegion(), name=name
-        )
-    if name == "gn":
-        descent = optx.NewtonDescent(linear_solver=lx.Cholesky())
-        return HessianForm(rtol, atol, descent, optx.LearningRate(1.0), name=name)
+    """The solver `name` (one of SOLVERS) with the given tolerances: a `LeastSquares`, or
+    an optimistix minimiser."""
+    if name in LEAST_SQUARES:
+        return LeastSquares(name, rtol, atol)
     if name == "bfgs":
+        import optimistix as optx
+
         return optx.BFGS(rtol, atol)
     if name == "adam":
         import optax  # only for this solver: a plain fit does not pay its import
+        import optimistix as optx
 
         return optx.OptaxMinimiser(optax.adam(learning_rate), rtol, atol)
     raise InvlightError(f"solver: unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
-
-
-def _small_change(rtol, atol, norm, y, y_diff, f, f_diff):
-    """Both the step and the cost's change are within atol + rtol of their size (Cauchy
-    termination, as optimistix's own least-squares solvers judge convergence)."""
-    y_small = norm(jnp.abs(y_diff) / (atol + rtol * jnp.abs(y))) < 1
-    f_small = jnp.abs(f_diff) / (atol + rtol * jnp.abs(f)) < 1
-    return y_small & f_small
-
-
-def _cond(pred, true_fun, false_fun, operand):
-    """`jax.lax.cond` over pytrees holding non-array (static) parts, such as lineax
-    operators' tags: only the arrays pass through the cond; the static parts, the same
-    in both branches, are taken from the traced branch."""
-    dynamic, static = eqx.partition(operand, eqx.is_array)
-    static_out = []
-
-    def branch(fun):
-        def run(d):
-            out, out_static = eqx.partition(fun(eqx.combine(d, static)), eqx.is_array)
-            static_out.append(out_static)
-            return out
-
-        return run
-
-    out = jax.lax.cond(pred, branch(true_fun), branch(false_fun), dynamic)
-    return eqx.combine(out, static_out[0])
-
-
-class _State(eqx.Module):
-    first_step: jax.Array
-    y: jax.Array  # the last accepted point
-    y_eval: jax.Array  # the next trial
-    search_state: eqx.Module
-    f_info: optx.FunctionInfo.EvalGradHessian
-    descent_state: eqx.Module
-    terminate: jax.Array
-    result: optx.RESULTS
-
-
-def _info(f, grad, hessian):
-    operator = lx.MatrixLinearOperator(hessian, lx.positive_semidefinite_tag)
-    return optx.FunctionInfo.EvalGradHessian(f, grad, operator)
-
-
-class HessianForm(eqx.Module):
-    """A least-squares solver from an optimistix descent and search, fed the Gauss-Newton
-    products (f, Jᵀr, JᵀJ) of each trial point by its caller.
-
-    The caller evaluates one function at each trial point, the one that also gives the
-    start's and the analysis' Gram matrices (so a fit compiles it once), and `advance`,
-    compiled once per size, takes the step: the search accepts or rejects the trial by its
-    cost, the descent proposes the next trial from the last accepted point's products.
-    """
-
-    rtol: float
-    atol: float
-    descent: optx.AbstractDescent
-    search: optx.AbstractSearch
-    norm: Callable = optx.max_norm
-    initial_step_size: float | None = None
-    name: str = eqx.field(static=True, default="")  # SOLVERS' name: what `key` says
-
-    def key(self) -> str:
-        """What a compiled step depends on beyond its arguments (`fitters._programs`): the
-        solver (its descent and search are `make_solver`'s for the name) and its settings."""
-        return f"{self.name} {self.rtol!r} {self.atol!r} {self.initial_step_size!r}"
-
-    def init(self, y) -> _State:
-        """The state before the first trial, which is y itself."""
-        n = y.shape[0]
-        f_info = _info(jnp.zeros((), y.dtype), jnp.zeros_like(y), jnp.zeros((n, n), y.dtype))
-        search_state = self.search.init(y, f_info)
-        if self.initial_step_size is not None:
-            size = jnp.asarray(self.initial_step_size, y.dtype)
-            search_state = eqx.tree_at(lambda s: s.step_size, search_state, size)
-        return _State(
-            first_step=jnp.array(True),
-            y=y,
-            y_eval=y,
-            search_state=search_state,
-            f_info=f_info,
-            descent_state=self.descent.init(y, f_info),
-            terminate=jnp.array(False),
-            result=optx.RESULTS.successful,
-        )
-
-    def advance(self, state: _State, f, grad, hessian) -> _State:
-        """The step after the products (f, grad, hessian) at `state.y_eval`."""
-        # The search reads only the trial's cost; the derivatives are the last accepted's.
-        trial = _info(f, state.f_info.grad, state.f_info.hessian.matrix)
-        step_size, accept, search_result, search_state = self.search.step(
-            state.first_step, state.y, state.y_eval, state.f_info, trial, state.search_state
-        )
-
-        def accepted(descent_state):
-            f_info = _info(f, grad, hessian)
-            descent_state = self.descent.query(state.y_eval, f_info, descent_state)
-            terminate = _small_change(
-                self.rtol,
-                self.atol,
-                self.norm,
-                state.y_eval,
-                state.y_eval - state.y,
-                f,
-                f - state.f_info.f,
-            )
-            return state.y_eval, f_info, descent_state, terminate & ~state.first_step
-
-        def rejected(descent_state):
-            return state.y, state.f_info, descent_state, jnp.array(False)
-
-        y, f_info, descent_state, terminate = _cond(accept, accepted, rejected, state.descent_state)
-        y_descent, descent_result = self.descent.step(step_size, descent_state)
-        # Also stop when the model promises less than rtol of the cost from the next step
-        # (as MINPACK does): at the cost's rounding floor steps are only ever rejected, and
-        # would be until the damping grew without bound.  (Relative only: an absolute
-        # floor would stop noise-free fits short of the precision they can reach.)
-        g, H = f_info.grad, f_info.hessian.matrix
-        predicted = -(g @ y_descent + 0.5 * y_descent @ (H @ y_descent))
-        terminate = terminate | (predicted <= self.rtol * f_info.f)
-        result = optx.RESULTS.where(
-            search_result == optx.RESULTS.successful, descent_result, search_result
-        )
-        return _State(
-            first_step=jnp.array(False),
-            y=y,
-            y_eval=y + y_descent,
-            search_state=search_state,
-            f_info=f_info,
-            descent_state=descent_state,
-            terminate=terminate,
-            result=result,
-        )

@@ -97,14 +97,18 @@ def test_without_the_cache_nothing_is_kept(folder, cache_off):
     assert invlight.cache_folder("gbuffers") is None
 
 
-def test_a_repeat_fit_imports_neither_trimesh_nor_scipys_image_modules(tmp_path, folder):
+def test_a_repeat_fit_imports_no_mesh_image_or_solver_library(tmp_path, folder):
+    """Its mesh and G-buffers come from the cache, its metrics are NumPy, its solver's
+    step is a kept program: no trimesh, scipy's image modules, optimistix or lineax."""
     env = {**os.environ, "INVLIGHT_CACHE_DIR": str(tmp_path / "cache")}
     fit = [sys.executable, "-X", "importtime", "-m", "invlight.cli", "fit", str(folder)]
     first = subprocess.run(
         fit + ["--out", str(tmp_path / "a.json")], env=env, capture_output=True, text=True
     )
     assert first.returncode == 0, first.stderr[-2000:]
-    assert " trimesh" in first.stderr  # the first run reads the mesh and casts the rays
+    # The first run reads the mesh, casts the rays and traces the solver's step.
+    for module in (" trimesh", " optimistix", " lineax"):
+        assert module in first.stderr
     again = subprocess.run(
         fit + ["--out", str(tmp_path / "b.json")], env=env, capture_output=True, text=True
     )
@@ -112,7 +116,7 @@ def test_a_repeat_fit_imports_neither_trimesh_nor_scipys_image_modules(tmp_path,
     imported = {
         line.rsplit("|", 1)[-1].strip() for line in again.stderr.splitlines() if "|" in line
     }
-    for module in ("trimesh", "scipy.spatial", "scipy.ndimage", "skimage"):
+    for module in ("trimesh", "scipy.spatial", "scipy.ndimage", "skimage", "optimistix", "lineax"):
         assert module not in imported
     a, b = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("a.json", "b.json"))
     assert [p["value"] for p in a] == [p["value"] for p in b]
