@@ -28,6 +28,7 @@ from ._problem import Problem as Problem
 from ._problem import Residuals as Residuals
 from ._problem import flat_residuals as flat_residuals
 from ._problem import make_problem as make_problem
+from ._programs import warm_up as warm_up
 from ._report import write_report as write_report
 from ._result import FitResult as FitResult
 from ._result import Progress as Progress

@@ -19,6 +19,7 @@ from invlight import InvlightError, Scene, gbuffers, load_images, load_scene
 from ._analysis import analyse, information_criteria, value_gram
 from ._params import Parameter, all_groups, free_parameters, with_values
 from ._problem import LOSSES, Residuals, make_problem
+from ._programs import warm_up
 from ._quality import Assessment, assess_problem
 from ._result import FitResult, Progress, Stats, Status
 from ._solve import SPOT_SCHEDULE, Settings, Space, plan, prepare_steps, solve
@@ -69,6 +70,7 @@ def fit(
     InvlightError.
     """
     t0 = time.perf_counter()
+    warm_up()
     scene = scene if isinstance(scene, Scene) else load_scene(scene)
     images = load_images(scene) if images is None else images
     settings = _settings(

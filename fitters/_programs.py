@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib
 import sys
 import threading
 from collections import OrderedDict
@@ -35,7 +36,7 @@ import numpy as np
 
 from invlight import InvlightError, cache_folder, source_digest, write_atomically
 
-__all__ = ["Program", "program"]
+__all__ = ["Program", "program", "warm_up"]
 
 KEEP = 256  # programs kept in the folder; the oldest are removed beyond this
 _SOURCES = ("invlight", "fitters")
@@ -159,6 +160,16 @@ class Program:
         if path is not None:
             _keep(path, exported.serialize())
         return exported
+
+
+@functools.cache
+def warm_up() -> None:
+    """Start, on a worker thread, what the first lowering of a program waits for: on the
+    CPU, jaxlib initialises its LAPACK (for any `jax.export` program) from scipy.linalg,
+    an import of 0.2-0.3 s that the caller's reading of its inputs can hide (`fit` calls
+    this first; the `invlight` command before it reads the scene)."""
+    if jax.default_backend() == "cpu":
+        _COMPILER.submit(importlib.import_module, "scipy.linalg")
 
 
 def _put(cache: OrderedDict, key, value, size: int = 64) -> None:

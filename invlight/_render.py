@@ -152,8 +152,12 @@ def _points(scene, view, gb: GBuffer, mode: str, keep, rigid: bool):
         corners = weights = None
     else:
         faces = np.asarray(scene.mesh.faces)[gb.triangle[keep]]
-        used, corners = np.unique(faces, return_inverse=True)
-        corners, weights = corners.reshape(-1, 3), gb.barycentric[keep]
+        # The vertices the pixels blend, ascending, and each corner's index among them:
+        # np.unique(faces, return_inverse=True) without its sort (vertex ids are dense).
+        seen = np.zeros(len(scene.mesh.vertices), bool)
+        seen[faces] = True
+        used, corners = np.flatnonzero(seen), (np.cumsum(seen) - 1)[faces]
+        weights = gb.barycentric[keep]
         P = np.asarray(scene.mesh.vertices, np.float64)[used]
         n = np.asarray(scene.vertex_normals, np.float64)[used]
         if not rigid:
