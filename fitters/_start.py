@@ -37,10 +37,7 @@ def start(scene, params, residuals, problem) -> Start:
     `problem` (float64: the first pixel level)."""
     u = np.array([p.to_unconstrained(p.get(scene)) for p in params])
     v = values_of(params, u)
-    # On the spot edge the solve starts on: smoothed for a free cutoff, else GL's own.
-    cutoff = any(p.field == "spot_cutoff" for p in params)
-    width = SPOT_SCHEDULE[0] if cutoff else 0.0
-    G, g, r = value_gram(residuals, v, problem, np.asarray(width))
+    G, g, _ = value_gram(residuals, v, problem, np.asarray(SPOT_SCHEDULE[0]))
     G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
@@ -51,12 +48,13 @@ def start(scene, params, residuals, problem) -> Start:
         # Kept only where it lowers the cost: clamping and censoring make the model only
         # piecewise linear in the colours.
         v_try = best_colours(G, g, v, colours, params)
+
         # The costs on GL's exact edge, from the products (not a program of their own:
-        # compiling one cost more than the evaluations).
+        # compiling one cost more than the two evaluations).
         def rss(v):
             return sum_of_squares(value_gram(residuals, v, problem, np.asarray(0.0))[2])
 
-        if rss(v_try) < (rss(v) if cutoff else sum_of_squares(r)):
+        if rss(v_try) < rss(v):
             u[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
     # (The colours' columns do not depend on the colours; the others' scales are still
     # close enough to condition the solve.)

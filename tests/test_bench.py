@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 import fitters
@@ -117,10 +118,14 @@ def test_whole_process_rows(tmp_path, tiny):
         assert r["status"] == "converged", r
         assert r["param_error"] < 1e-4 and r["mode"] == "vertex" and r["seconds"] > 0
         assert r["seconds_per_step"] > 0
+        # The median of its interleaved runs, each its own process.
+        assert r["repeats"] == len(r["seconds_all"]) == process.RUNS_EACH
+        assert r["seconds"] == pytest.approx(np.median(r["seconds_all"]), abs=1e-3)
     assert rows[0]["step_cost_in_forward_evals"] > 0  # invlight's median step
     assert [r["default"] for r in rows] == [True, False, True, False]
     assert rows[1]["agreement"] < 1e-4
-    assert any((tmp_path / "cache-invlight-fit").iterdir())  # the repeat had a cache
+    assert any((tmp_path / "cache-invlight-fit-0").iterdir())  # the repeats' cache
+    assert any((tmp_path / f"cache-invlight-fit-{process.RUNS_EACH - 1}").iterdir())
     h = report.headline(rows)
     assert h["process_repeat"]["scipy_over_invlight"] > 0
 

@@ -1,8 +1,10 @@
 """Whole-process rows: `invlight fit SET --out FIT.json` (no other flag: the default fit)
 against `python benchmarks/scipy_fit.py SET` (scipy's trf with the JAX Jacobian), each a
 fresh process timed from start to exit; first with an empty JAX compilation cache
-(a new folder, one per method: `cache_env`), then again with the cache that run left.
-The set: spot_sphere in vertex shading, its cutoff held at the truth."""
+(a new folder per method and run: `cache_env`), then again with the cache the first run
+left.  Each is run RUNS_EACH times, the two methods interleaved (this machine's speed
+drifts within minutes), and the row gives the median.  The set: spot_sphere in vertex
+shading, its cutoff held at the truth."""
 
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from .cases import Case, held_at_truth, no_cutoff, param_error
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scipy_fit.py"
 RUNS = ("first", "repeat")
+RUNS_EACH = 3  # processes per method and run, interleaved; the rows give the median
 
 
 def invlight_command() -> str:
@@ -93,21 +96,30 @@ def process_rows(folder: Path, views: int, size: int, emit, *, seed=0, timeout_s
     }
     found: dict = {}
     for run in RUNS:
-        for method, command in commands.items():
-            out = folder / f"{method}-{run}.json"
-            env = cache_env(folder / f"cache-{method}")
+        timed: dict = {method: [] for method in commands}
+        for i in range(RUNS_EACH):
+            for method, command in commands.items():
+                # A first run gets an empty cache of its own; a repeat the first one's.
+                cache = folder / f"cache-{method}-{i if run == 'first' else 0}"
+                out = folder / f"{method}-{run}.json"
+                out.unlink(missing_ok=True)
+                p = _timed_process(command(out), cache_env(cache), timeout_s)
+                timed[method].append((p, out))
+        for method, processes in timed.items():
             base = dict(
                 sweep="process", method=method, peer=method != "invlight-fit",
                 library="scipy" if method != "invlight-fit" else "invlight",
                 default=method == "invlight-fit", solver="lm" if method == "invlight-fit" else
-                "trf", dtype="float64", subsample=1.0, run=run, command=shown[method] + out.name,
-                **case.describe,
+                "trf", dtype="float64", subsample=1.0, run=run,
+                command=shown[method] + f"{method}-{run}.json", **case.describe,
             )  # fmt: skip
-            p = _timed_process(command(out), env, timeout_s)
-            if not out.exists():
+            failed = [(p, out) for p, out in processes if p["returncode"] != 0 or not out.exists()]
+            if failed:
+                p = failed[0][0]
                 emit(runs.row(**base, status="error", seconds=p["seconds"],
                               error=f"exit {p['returncode']}: {p['output']}"))  # fmt: skip
                 continue
+            p, out = processes[-1]
             result = json.loads(out.read_text())
             values = {q["name"]: q["value"] for q in result["parameters"]}
             if method == "invlight-fit":  # the step: the fit's median (compiled) step
@@ -121,13 +133,16 @@ def process_rows(folder: Path, views: int, size: int, emit, *, seed=0, timeout_s
                 jacobians, per_step, cost = result["njev"], solve / max(steps, 1), None
             found[(method, run)] = values
             error, worst = param_error(case.truth, names, [values[n] for n in names])
+            seconds = [q["seconds"] for q, _ in processes]
             emit(runs.row(
-                **base, seconds=p["seconds"], repeats=1, steps=steps, jacobians=jacobians,
+                **base, seconds=float(np.median(seconds)), repeats=len(seconds),
+                seconds_all=[round(x, 3) for x in seconds], steps=steps, jacobians=jacobians,
                 solve_seconds=solve, seconds_per_step=per_step, forward_seconds=fwd,
                 step_cost_in_forward_evals=cost, param_error=error,
-                worst_parameter=worst, rmse=rmse, status=status, peak_rss_mb=p["peak_rss_mb"],
+                worst_parameter=worst, rmse=rmse, status=status,
+                peak_rss_mb=max(q["peak_rss_mb"] for q, _ in processes),
                 returncode=p["returncode"], agreement=_agreement(found, run, names),
-                note="whole process, wall seconds from start to exit",
+                note=f"whole process, wall seconds from start to exit: median of {len(seconds)}",
             ))  # fmt: skip
 
 

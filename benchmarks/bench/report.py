@@ -176,8 +176,10 @@ ROWS = (
 )  # fmt: skip
 PROCESS = (
     ("run", "run"), ("method", "method"), ("default", "default"), ("mode", "mode"),
-    ("pixels", "pixels"), ("wall s", "seconds"), ("solve s", "solve_seconds"),
-    ("steps", "steps"), ("step / fwd", "step_cost_in_forward_evals"), ("fwd ms", _fwd_ms),
+    ("pixels", "pixels"), ("wall s", "seconds"), ("runs", "repeats"),
+    ("each s", lambda r: ", ".join(f"{x:.2f}" for x in r.get("seconds_all") or ())),
+    ("solve s", "solve_seconds"), ("steps", "steps"),
+    ("step / fwd", "step_cost_in_forward_evals"), ("fwd ms", _fwd_ms),
     ("param err", "param_error"), ("agreement", "agreement"), ("peak MB", "peak_rss_mb"),
     ("status", _status), ("command", "command"),
 )  # fmt: skip
@@ -217,8 +219,10 @@ NOTES = (
     "optax-adam: Adam on 0.5 mean(r^2) in u, one jitted lax.scan; the learning rate is the "
     "sweep's lowest final cost (sweep adam-lr).",
     "Whole process: fresh processes, wall seconds from start to exit (imports, loading, "
-    "G-buffers, compiling, solving, writing); first with an empty JAX compilation cache "
-    "(JAX_COMPILATION_CACHE_DIR a new folder per method), repeat with the cache it left. "
+    "G-buffers, compiling, solving, writing), the median of `runs` (the two methods "
+    "interleaved; `each s` lists them); first with an empty JAX compilation cache "
+    "(JAX_COMPILATION_CACHE_DIR a new folder per method and run), repeat with the cache "
+    "the first one left. "
     "scipy's script is benchmarks/scipy_fit.py (trf with bounds, jax.jacfwd); its step / fwd "
     "is solve seconds / nfev.  agreement: the largest relative difference between the two "
     "fits' values.",
