@@ -217,6 +217,7 @@ def _flat_function(P, n, material, lights, model):
     return f, x0
 
 
+@pytest.mark.slow  # (~40 s of the default run; the products' tests check derivatives there)
 def test_jacobian_matches_finite_differences():
     rng = np.random.default_rng(4)
     material, lights, model = random_scene(rng, 3, True, clamp=False)
