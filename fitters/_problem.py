@@ -20,6 +20,7 @@ from invlight import (
     InvlightError,
     basis_channel,
     blend,
+    on_device,
     prepare,
     shade_basis,
     shade_frames_soa,
@@ -102,7 +103,7 @@ class Pairs(eqx.Module):
             return_inverse=True,
         )
         dtype = chunk.weights[0].dtype
-        i32 = lambda x: _device(x, np.int32)  # noqa: E731
+        i32 = lambda x: _host(x, np.int32)  # noqa: E731
         pixel_pair = pair.reshape(-1, 9)[triangle.ravel()]
         pair_weight = np.repeat(w, 3, axis=1) * np.tile(w, (1, 3))
         base = np.bincount(
@@ -114,8 +115,8 @@ class Pairs(eqx.Module):
             i32(keys // m),
             i32(keys % m),
             i32(pixel_pair),
-            _device(pair_weight, dtype),
-            _device(base, dtype),
+            _host(pair_weight, dtype),
+            _host(base, dtype),
             i32(np.flatnonzero(censored)),
         )
 
@@ -206,7 +207,7 @@ def make_problem(
         k = rng.random(len(obs)) < subsample if subsample < 1.0 else np.ones(len(obs), bool)
         k &= opaque
         keep.append(k)
-        pixels.append(_device(np.asarray(gb.pixel)[k], np.int32))
+        pixels.append(_host(np.asarray(gb.pixel)[k], np.int32))
         observed.append(obs[k])
         censored.append((obs[k] >= 1.0) & clips_at_one(scene, i))
     if sum(len(o) for o in observed) == 0:
@@ -216,21 +217,21 @@ def make_problem(
     weight = np.repeat(root, [len(o) for o in observed])
     censored = np.concatenate(censored)
     pairs = _pairs(frames, weight, censored)
-    return Problem(
+    problem = Problem(
         frames,
-        _device(np.concatenate(observed), dtype),
-        _device(censored, bool),
-        _device(weight, dtype),
-        [_device(w, dtype) for w in root],
+        _host(np.concatenate(observed), dtype),
+        _host(censored, bool),
+        _host(weight, dtype),
+        [_host(w, dtype) for w in root],
         pixels,
         pairs,
     )
+    return on_device(problem)
 
 
-def _device(x, dtype) -> jax.Array:
-    """`x` converted by NumPy, then put on the device (a conversion there would compile a
-    small program per shape: ~10 ms each)."""
-    return jax.device_put(np.asarray(x, jax.dtypes.canonicalize_dtype(dtype)))
+def _host(x, dtype) -> np.ndarray:
+    """`x` converted by NumPy to what JAX makes of `dtype` (`on_device` puts it there)."""
+    return np.asarray(x, jax.dtypes.canonicalize_dtype(dtype))
 
 
 def _pairs(frames: Frames, w, censored) -> list[Pairs | None]:

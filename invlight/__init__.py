@@ -26,6 +26,7 @@ from ._render import Chunk as Chunk
 from ._render import Frames as Frames
 from ._render import blend as blend
 from ._render import gbuffers as gbuffers
+from ._render import on_device as on_device
 from ._render import prepare as prepare
 from ._render import render as render
 from ._render import shade_basis as shade_basis

@@ -195,7 +195,15 @@ def prepare(scene, mode: str | None = None, dtype=jnp.float32, gbufs=None, keep=
         else:
             groups.append([i])
     chunks = [_chunk(scene, [(i, gbufs[i], keep[i]) for i in g], mode, dtype) for g in groups]
-    return Frames(chunks, tuple(int(k.sum()) for k in keep))
+    return on_device(Frames(chunks, tuple(int(k.sum()) for k in keep)))
+
+
+def on_device(tree):
+    """`tree` with its NumPy arrays put on the device, in one transfer (one by one, the
+    puts cost more than building the arrays).  Arrays are converted by NumPy first: a
+    conversion on the device would compile a small program per shape."""
+    arrays, rest = eqx.partition(tree, eqx.is_array)
+    return eqx.combine(jax.device_put(arrays), rest)
 
 
 def _chunk(scene, members, mode, dtype) -> Chunk:
@@ -204,19 +212,15 @@ def _chunk(scene, members, mode, dtype) -> Chunk:
     ortho = [is_orthographic(scene.views[i].projection) for i, _, _ in members]
 
     def rows(x, kind=dtype):  # (M, 3) parts -> a tuple of three (M,) arrays
-        # Converted by NumPy and put on the device as they are: a conversion on the device
-        # would compile a small program per shape.
         x = np.asarray(np.concatenate(x), jax.dtypes.canonicalize_dtype(kind))
-        return tuple(jax.device_put(np.ascontiguousarray(x[:, j])) for j in range(3))
+        return tuple(np.ascontiguousarray(x[:, j]) for j in range(3))
 
     P, n = rows([p[0] for p in parts]), rows([p[1] for p in parts])
     eye = rows([p[2] for p in parts]) if rigid else None
     if all(ortho) or not any(ortho):
         orthographic = bool(ortho[0])
     else:
-        orthographic = jax.device_put(
-            np.concatenate([np.full(len(p[0]), o) for p, o in zip(parts, ortho)])
-        )
+        orthographic = np.concatenate([np.full(len(p[0]), o) for p, o in zip(parts, ortho)])
     frame = _IDENTITY if rigid else _static(scene.views[members[0][0]].view)
     if mode == "fragment":
         return Chunk(P, n, eye, orthographic, frame)
