@@ -166,16 +166,15 @@ def _local_sigma(r: np.ndarray, pixel: np.ndarray, width: int) -> float | None:
     """Noise sigma from differences of horizontally and vertically neighbouring residuals
     (both non-zero: an exact 0 is a censored channel), trimmed of the largest 5%."""
     pixel = np.asarray(pixel)
-    diffs = []
-    for step in (1, width):
-        b = np.searchsorted(pixel, pixel + step)
-        b = np.minimum(b, len(pixel) - 1)
-        ok = pixel[b] == pixel + step
-        if step == 1:
-            ok &= (pixel % width) != width - 1  # not across the end of a row
-        d = r[ok] - r[b[ok]]
-        used = (r[ok] != 0) & (r[b[ok]] != 0)
-        diffs.append(d[used])
+    # The right-hand neighbour is the next covered pixel (they are ascending) when it is the
+    # next column of the same row; the one below is found by a search.
+    right = (pixel[1:] == pixel[:-1] + 1) & (pixel[:-1] % width != width - 1)
+    below = np.minimum(np.searchsorted(pixel, pixel + width), len(pixel) - 1)
+    ok = pixel[below] == pixel + width
+    diffs = [
+        (a - b)[(a != 0) & (b != 0)]
+        for a, b in ((r[:-1][right], r[1:][right]), (r[ok], r[below[ok]]))
+    ]
     d2 = np.concatenate(diffs) ** 2
     if d2.size < 16:
         return None
@@ -346,8 +345,9 @@ def ssim(a, b, k: int = SSIM_WINDOW) -> float:
     skimage.metrics.structural_similarity(a, b, data_range=1, channel_axis=2) (Wang et
     al. 2004 with a uniform k x k window, sample covariances, the mean over the windows
     that lie inside the image, then over the channels)."""
-    x = np.moveaxis(np.asarray(a, np.float64), 2, 0)
-    y = np.moveaxis(np.asarray(b, np.float64), 2, 0)
+    # Channels first, each contiguous: the running sums then walk memory in order.
+    x = np.ascontiguousarray(np.moveaxis(np.asarray(a, np.float64), 2, 0))
+    y = np.ascontiguousarray(np.moveaxis(np.asarray(b, np.float64), 2, 0))
     ux, uy, uxx, uyy, uxy = _window_sums(np.stack([x, y, x * x, y * y, x * y]), k) / k**2
     c1, c2 = 0.01**2, 0.03**2
     sample = k**2 / (k**2 - 1)
@@ -358,12 +358,13 @@ def ssim(a, b, k: int = SSIM_WINDOW) -> float:
 
 def _window_sums(x, k: int):
     """The sums over every k x k window inside the last two axes of x (each shrinks by
-    k - 1), by running sums along each axis."""
-    for axis in (-2, -1):
-        c = np.moveaxis(np.cumsum(x, axis=axis), axis, 0)
-        sums = c[k - 1 :].copy()
-        sums[1:] -= c[:-k]
-        x = np.moveaxis(sums, 0, axis)
+    k - 1), by running sums along each axis (the layout kept: C-contiguous in and out)."""
+    c = np.cumsum(x, axis=-2)
+    x = c[..., k - 1 :, :].copy()
+    x[..., 1:, :] -= c[..., :-k, :]
+    c = np.cumsum(x, axis=-1)
+    x = c[..., k - 1 :].copy()
+    x[..., 1:] -= c[..., :-k]
     return x
 
 
