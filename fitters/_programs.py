@@ -81,7 +81,8 @@ class Program:
 
     def output_shapes(self, residuals, *args):
         """The shapes and dtypes of what the program returns for `args` (a pytree of
-        `jax.ShapeDtypeStruct`), from its traced or loaded program: nothing is run."""
+        `jax.ShapeDtypeStruct`), from its traced or loaded program, prepared as `prepare`
+        does: nothing is run."""
         _, (exported, _) = self._entry(residuals, args)
         return jax.tree.unflatten(exported.out_tree, exported.out_avals)
 

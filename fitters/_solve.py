@@ -323,9 +323,7 @@ def prepare_steps(settings: Settings, space: Space) -> None:
     for stage in plan(settings, space):
         if isinstance(stage, Run) and isinstance(stage.solver, LeastSquares):
             n = len(stage.moving)
-            y = np.zeros(n, dtype)
-            _first_state.prepare(stage.solver, y)
-            shapes, _ = _first_state.output_shapes(stage.solver, y)
+            shapes, _ = _first_state.output_shapes(stage.solver, np.zeros(n, dtype))
             state = [np.zeros(x.shape, x.dtype) for x in shapes]
             zeros = np.zeros((), dtype), np.zeros(n, dtype), np.zeros((n, n), dtype)
             _advance.prepare(stage.solver, state, *zeros)

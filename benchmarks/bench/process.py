@@ -101,11 +101,12 @@ def process_rows(folder: Path, views: int, size: int, emit, *, seed=0, timeout_s
             for method, command in commands.items():
                 # A first run gets an empty cache of its own; a repeat the first one's.
                 cache = folder / f"cache-{method}-{i if run == 'first' else 0}"
-                out = folder / f"{method}-{run}.json"
+                out = folder / f"{method}-{run}.json"  # (each run's replaces the last's)
                 out.unlink(missing_ok=True)
                 p = _timed_process(command(out), cache_env(cache), timeout_s)
-                timed[method].append((p, out))
+                timed[method].append(dict(p, wrote=out.exists()))
         for method, processes in timed.items():
+            out = folder / f"{method}-{run}.json"
             base = dict(
                 sweep="process", method=method, peer=method != "invlight-fit",
                 library="scipy" if method != "invlight-fit" else "invlight",
@@ -113,13 +114,13 @@ def process_rows(folder: Path, views: int, size: int, emit, *, seed=0, timeout_s
                 "trf", dtype="float64", subsample=1.0, run=run,
                 command=shown[method] + f"{method}-{run}.json", **case.describe,
             )  # fmt: skip
-            failed = [(p, out) for p, out in processes if p["returncode"] != 0 or not out.exists()]
+            failed = [p for p in processes if p["returncode"] != 0 or not p["wrote"]]
             if failed:
-                p = failed[0][0]
+                p = failed[0]
                 emit(runs.row(**base, status="error", seconds=p["seconds"],
                               error=f"exit {p['returncode']}: {p['output']}"))  # fmt: skip
                 continue
-            p, out = processes[-1]
+            p = processes[-1]
             result = json.loads(out.read_text())
             values = {q["name"]: q["value"] for q in result["parameters"]}
             if method == "invlight-fit":  # the step: the fit's median (compiled) step
@@ -133,14 +134,14 @@ def process_rows(folder: Path, views: int, size: int, emit, *, seed=0, timeout_s
                 jacobians, per_step, cost = result["njev"], solve / max(steps, 1), None
             found[(method, run)] = values
             error, worst = param_error(case.truth, names, [values[n] for n in names])
-            seconds = [q["seconds"] for q, _ in processes]
+            seconds = [q["seconds"] for q in processes]
             emit(runs.row(
                 **base, seconds=float(np.median(seconds)), repeats=len(seconds),
                 seconds_all=[round(x, 3) for x in seconds], steps=steps, jacobians=jacobians,
                 solve_seconds=solve, seconds_per_step=per_step, forward_seconds=fwd,
                 step_cost_in_forward_evals=cost, param_error=error,
                 worst_parameter=worst, rmse=rmse, status=status,
-                peak_rss_mb=max(q["peak_rss_mb"] for q, _ in processes),
+                peak_rss_mb=max(q["peak_rss_mb"] for q in processes),
                 returncode=p["returncode"], agreement=_agreement(found, run, names),
                 note=f"whole process, wall seconds from start to exit: median of {len(seconds)}",
             ))  # fmt: skip
