@@ -17,12 +17,12 @@ import dataclasses
 import math
 import re
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from invlight import FREE_FIELDS, NO_SPOT, RANGES, InvlightError, check_free
+from invlight.pytree import replace
 
 __all__ = [
     "COLOUR_FIELDS",
@@ -191,11 +191,11 @@ def records(scene, params: list[Parameter], values):
             new = xp.stack([xp.asarray(free.get(i, base[i]), dtype) for i in range(base.size)])
         kind, light, field, _ = parse_name(group)
         if kind == "material":
-            material = eqx.tree_at(lambda r: getattr(r, field), material, new)
+            material = replace(material, **{field: new})
         elif kind == "light_model":
-            model = eqx.tree_at(lambda r: getattr(r, field), model, new)
+            model = replace(model, **{field: new})
         else:
-            lights[light] = eqx.tree_at(lambda r: getattr(r, field), lights[light], new)
+            lights[light] = replace(lights[light], **{field: new})
     return material, lights, model
 
 

@@ -9,7 +9,6 @@ contributing pred - obs only when the prediction is darker, nothing when brighte
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,6 +25,7 @@ from invlight import (
     shade_frames_soa,
     shade_points,
 )
+from invlight.pytree import Record, field
 
 from ._params import jacobian_blocks, records
 
@@ -45,7 +45,7 @@ __all__ = [
 LOSSES = ("linear", "huber", "cauchy")
 
 
-class Problem(eqx.Module):
+class Problem(Record):
     """The constant arrays of a fit (jit arguments, not baked-in constants).
 
     The pixels of every view are joined, view by view (each view's in its G-buffer's
@@ -63,7 +63,7 @@ class Problem(eqx.Module):
     pairs: list[Pairs | None]
 
 
-class Pairs(eqx.Module):
+class Pairs(Record):
     """The interpolation W (pixels x vertices) of a vertex-mode chunk, laid out for the
     Gauss-Newton products in vertex space: the vertex pairs (a, b), a <= b, that its
     pixels blend (the corner pairs of each covered triangle, in ascending order of a),
@@ -324,16 +324,16 @@ def _interleave(channels):
     return jnp.stack(channels, axis=1).reshape(-1)
 
 
-class Residuals(eqx.Module):
+class Residuals(Record):
     """The residuals as a function of the free parameters' values (not their transforms):
     `Residuals(scene, params)(values, problem, spot_smoothing=None)` is the flat residual
     vector of `residuals`, jittable and differentiable in `values`.  The one residual
     function of the fit's start and analysis, and of the benchmark's peers."""
 
-    scene: object = eqx.field(static=True)
-    params: tuple = eqx.field(static=True)
-    loss: str = eqx.field(static=True, default="linear")
-    loss_scale: float = eqx.field(static=True, default=0.05)
+    scene: object = field(static=True)
+    params: tuple = field(static=True)
+    loss: str = field(static=True, default="linear")
+    loss_scale: float = field(static=True, default=0.05)
 
     def __call__(self, values, problem: Problem, spot_smoothing=None):
         m, ls, lm = records(self.scene, list(self.params), values)

@@ -30,11 +30,11 @@ from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import numpy as np
 
 from invlight import InvlightError, cache_folder, source_digest, write_atomically
+from invlight.pytree import combine, is_array, partition
 
 __all__ = ["Program", "program", "warm_up"]
 
@@ -76,45 +76,50 @@ class Program:
     def prepare(self, residuals, *args) -> tuple[list, Future]:
         """(the arrays of `args`, the program that takes them as a Future): traced (or
         loaded) and lowered now, compiled on a worker thread."""
-        leaves, (_, future) = self._entry(residuals, args)
-        return leaves, future
+        leaves, entry = self._entry(residuals, args)
+        if entry[1] is None:
+            # Lowered here: JAX's settings (x64) are the calling thread's.
+            lowered = jax.jit(entry[0].call).lower(*leaves)
+            with self._lock:
+                if entry[1] is None:
+                    entry[1] = _COMPILER.submit(lowered.compile)
+        return leaves, entry[1]
 
     def output_shapes(self, residuals, *args):
         """The shapes and dtypes of what the program returns for `args` (a pytree of
-        `jax.ShapeDtypeStruct`), from its traced or loaded program, prepared as `prepare`
-        does: nothing is run."""
+        `jax.ShapeDtypeStruct`), from its traced or loaded program: nothing is compiled or
+        run."""
         _, (exported, _) = self._entry(residuals, args)
         return jax.tree.unflatten(exported.out_tree, exported.out_avals)
 
     def _entry(self, residuals, args):
-        """(the arrays of `args`, (the exported program, the Future of its compiled code)).
+        """(the arrays of `args`, [the exported program, the Future of its compiled code,
+        None until `prepare`]).
         The program of an earlier call is found by its residual object (kept alive with
         the entry, so that its id stays its own), the arguments' structure, their
         non-array leaves and the arrays' shapes and dtypes: no hashing of descriptions per
         call."""
         flat, treedef = jax.tree.flatten(args)
-        is_array = [eqx.is_array(x) for x in flat]
-        leaves = [x for x, a in zip(flat, is_array) if a]
+        arrays = [is_array(x) for x in flat]
+        leaves = [x for x, a in zip(flat, arrays) if a]
         fast = (
             id(residuals),
             treedef,
-            tuple(is_array),
-            tuple(x for x, a in zip(flat, is_array) if not a),
+            tuple(arrays),
+            tuple(x for x, a in zip(flat, arrays) if not a),
             tuple((x.shape, np.dtype(x.dtype)) for x in leaves),
             jax.config.jax_enable_x64,
         )
         with self._lock:
             found = self._recent.get(fast)
         if found is None:
-            dynamic, static = eqx.partition(args, eqx.is_array)
+            dynamic, static = partition(args)
             d_treedef = jax.tree.structure(dynamic)
             key = self.key(residuals, static, d_treedef, leaves)
             with self._lock:
                 entry = self._compiled.get(key)
             if entry is None:
-                exported = self._exported(key, residuals, static, d_treedef, leaves)
-                # Lowered here: JAX's settings (x64) are the calling thread's.
-                entry = (exported, _COMPILER.submit(jax.jit(exported.call).lower(*leaves).compile))
+                entry = [self._exported(key, residuals, static, d_treedef, leaves), None]
             found = (residuals, entry)
             with self._lock:
                 _put(self._compiled, key, entry)
@@ -154,7 +159,7 @@ class Program:
                 print(f"warning: {path}: unreadable ({e}); removed, tracing anew", file=sys.stderr)
 
         def flat(*xs):
-            return self.fn(residuals, *eqx.combine(jax.tree.unflatten(treedef, xs), static))
+            return self.fn(residuals, *combine(jax.tree.unflatten(treedef, xs), static))
 
         shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
         exported = jax.export.export(jax.jit(flat))(*shapes)

@@ -9,8 +9,9 @@ more than 10 ("very strong" evidence on Kass and Raftery's scale).
 
 from __future__ import annotations
 
-import equinox as eqx
 import numpy as np
+
+from invlight.pytree import replace
 
 from ._fit import fit
 
@@ -29,16 +30,14 @@ BIC_THRESHOLD = 10.0
 def _without(scene, term: str, i: int):
     """`scene` with `term` (of light i) set to its absent value."""
     if term == "specular":
-        return scene.replace(
-            material=eqx.tree_at(lambda m: m.specular, scene.material, np.zeros(3))
-        )
+        return scene.replace(material=replace(scene.material, specular=np.zeros(3)))
     light = scene.lights[i]
     if term == "spot_exponent":
-        light = eqx.tree_at(lambda li: li.spot_exponent, light, np.float64(0.0))
+        light = replace(light, spot_exponent=np.float64(0.0))
     else:
         k = np.array(light.attenuation, np.float64)
         k[1 if term == "k1" else 2] = 0.0
-        light = eqx.tree_at(lambda li: li.attenuation, light, k)
+        light = replace(light, attenuation=k)
     lights = list(scene.lights)
     lights[i] = light
     return scene.replace(lights=tuple(lights))

@@ -26,10 +26,11 @@ import dataclasses
 import math
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from invlight.pytree import Record, field, filter_jit, is_array
 
 from ._analysis import value_gram
 from ._params import Parameter, records
@@ -288,18 +289,25 @@ def _moved(u, moving, d, z) -> np.ndarray:
 
 @program
 def _first_state(solver: LeastSquares, y):
-    """The solver's state before its first trial, which is y itself: `_flat`."""
+    """The solver's state before its first trial, which is y itself: `_flat`.  Only its
+    shapes are read (`Program.output_shapes`, nothing compiled): `_advance` starts from it
+    itself."""
     return _flat(solver.form().init(y), y.dtype)
 
 
 @program
-def _advance(solver: LeastSquares, state, f, grad, hessian):
+def _advance(solver: LeastSquares, state, f, grad, hessian, fresh):
     """The step after the products (f, grad, hessian) at the trial point of `state` (the
-    arrays of a state, as `_first_state` and `_advance` give them): `_flat`."""
+    arrays of a state, as `_advance` gives them), or, where `fresh`, of the state before
+    the first trial z = 0 (`state` then only has its shapes): `_flat`."""
+    import equinox as eqx  # (tracing only, as optimistix)
+
     form = solver.form()
-    shaped = lambda x: isinstance(x, jax.ShapeDtypeStruct)  # noqa: E731
-    dynamic, static = eqx.partition(eqx.filter_eval_shape(form.init, grad), shaped)
-    state = eqx.combine(jax.tree.unflatten(jax.tree.structure(dynamic), state), static)
+    first = form.init(jnp.zeros_like(grad))
+    dynamic, static = eqx.partition(first, eqx.is_array)
+    given = jax.tree.unflatten(jax.tree.structure(dynamic), state)
+    dynamic = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), dynamic, given)
+    state = eqx.combine(dynamic, static)
     return _flat(form.advance(state, f, grad, hessian), grad.dtype)
 
 
@@ -308,7 +316,8 @@ def _flat(state, dtype):
     point y, the next trial, the accepted cost, whether to stop, whether optimistix's
     result is success)).  The host holds a state as its arrays alone, so that a fit whose
     programs are kept runs its steps without importing optimistix."""
-    import optimistix as optx  # (tracing only)
+    import equinox as eqx  # (tracing only)
+    import optimistix as optx
 
     state = _cast_floats(state, dtype)
     read = state.y, state.y_eval, state.f_info.f, state.terminate
@@ -323,10 +332,16 @@ def prepare_steps(settings: Settings, space: Space) -> None:
     for stage in plan(settings, space):
         if isinstance(stage, Run) and isinstance(stage.solver, LeastSquares):
             n = len(stage.moving)
-            shapes, _ = _first_state.output_shapes(stage.solver, np.zeros(n, dtype))
-            state = [np.zeros(x.shape, x.dtype) for x in shapes]
             zeros = np.zeros((), dtype), np.zeros(n, dtype), np.zeros((n, n), dtype)
-            _advance.prepare(stage.solver, state, *zeros)
+            blank = _blank_state(stage.solver, n, dtype)
+            _advance.prepare(stage.solver, blank, *zeros, np.asarray(True))
+
+
+def _blank_state(solver: LeastSquares, n: int, dtype) -> list[np.ndarray]:
+    """Zero arrays of the shapes of `solver`'s state for n unknowns: what `_advance` takes
+    with `fresh`."""
+    shapes, _ = _first_state.output_shapes(solver, np.zeros(n, dtype))
+    return [np.zeros(x.shape, x.dtype) for x in shapes]
 
 
 def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limit):
@@ -336,8 +351,8 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
     moving = list(stage.moving)
     dtype = settings.jdtype
     smoothing = np.asarray(stage.width if stage.smoothed else 0.0, dtype)
-    state, (_, y_eval, *_) = _first_state(stage.solver, np.zeros(len(moving), dtype))
-    z = np.zeros(len(moving))
+    state, fresh = _blank_state(stage.solver, len(moving), dtype), np.asarray(True)
+    y_eval = z = np.zeros(len(moving))
     for _ in range(limit):
         t0 = time.perf_counter()
         at = _moved(u, moving, d, np.asarray(y_eval, np.float64))
@@ -351,8 +366,9 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         cast = lambda x: np.asarray(x, dtype)  # noqa: E731
         f = 0.5 * sum_of_squares(r)
         state, (y, y_eval, cost, done, ok) = _advance(
-            stage.solver, state, cast(f), cast(grad), cast(hessian)
+            stage.solver, state, cast(f), cast(grad), cast(hessian), fresh
         )
+        fresh = np.asarray(False)
         cost = float(cost)  # (waits for the step)
         seconds = time.perf_counter() - t0
         z_new = np.asarray(y, np.float64)
@@ -364,17 +380,17 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
 # --- the minimisers (BFGS, Adam): optimistix steps of the cost in z -----------------------
 
 
-class Objective(eqx.Module):
+class Objective(Record):
     """z -> half the sum of squared residuals, for the minimisers."""
 
-    scene: object = eqx.field(static=True)
-    params: tuple[Parameter, ...] = eqx.field(static=True)  # the active scalars
-    loss: str = eqx.field(static=True)
-    loss_scale: float = eqx.field(static=True)
-    spot: bool = eqx.field(static=True)  # whether to pass the annealed spot smoothing
+    scene: object = field(static=True)
+    params: tuple[Parameter, ...] = field(static=True)  # the active scalars
+    loss: str = field(static=True)
+    loss_scale: float = field(static=True)
+    spot: bool = field(static=True)  # whether to pass the annealed spot smoothing
     # Which entries of u the solver moves; the others stay at u0, which is an argument, so
     # held values (a searched cutoff) change without recompiling.
-    moving: tuple[int, ...] = eqx.field(static=True)
+    moving: tuple[int, ...] = field(static=True)
 
     def values(self, z, u0, d):
         """The parameters' values, one scalar each, from z (an array or a sequence)."""
@@ -412,14 +428,14 @@ def _minimiser_steps(settings, space: Space, stage: Run, u, d, problem, limit):
 
 def _cast_floats(tree, dtype):
     def cast(x):
-        if eqx.is_inexact_array(x) and x.dtype != dtype:
+        if is_array(x) and jnp.issubdtype(x.dtype, jnp.inexact) and x.dtype != dtype:
             return x.astype(dtype)
         return x
 
     return jax.tree_util.tree_map(cast, tree)
 
 
-@eqx.filter_jit
+@filter_jit
 def _step(solver, objective, z, state, args):
     """One minimiser step; compiled once per (solver, objective, shapes)."""
     import optimistix as optx
@@ -442,6 +458,8 @@ def _optimistix_init(solver, objective, z0, args):
     """The minimiser's first state.  A new state carries a new linearisation jaxpr, which
     jit compares by identity: the first one's static parts are reused, so that later
     stages and fits hit the compiled step."""
+    import equinox as eqx  # (as optimistix: the minimisers trace their steps)
+
     options, tags = {}, frozenset()
     leaves, treedef = jax.tree_util.tree_flatten((z0, args))
     key = (
@@ -490,7 +508,7 @@ def _optimistix_steps(solver, objective, z0, args, limit):
 # --- the cutoff's search ------------------------------------------------------------------
 
 
-@eqx.filter_jit
+@filter_jit
 def _costs(residuals, value_rows, problem):
     """The exact cost at each row of values (one forward evaluation each, in sequence)."""
 

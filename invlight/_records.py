@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import math
 
-import equinox as eqx
 import jax
 import numpy as np
+
+from .pytree import Record, field
 
 __all__ = ["MAX_MAGNITUDE", "NO_SPOT", "RANGES", "Material", "Light", "LightModel", "is_concrete"]
 
@@ -75,14 +76,14 @@ def _colour(record: str, name: str, x) -> None:
     _check(record, name, x, (3,))
 
 
-class Material(eqx.Module):
+class Material(Record):
     """Front-face material (glMaterial): RGB colours and the specular exponent s_rm."""
 
-    emission: jax.Array = eqx.field(default=(0.0, 0.0, 0.0), converter=_array)
-    ambient: jax.Array = eqx.field(default=_GREY02, converter=_array)
-    diffuse: jax.Array = eqx.field(default=(0.8, 0.8, 0.8), converter=_array)
-    specular: jax.Array = eqx.field(default=(0.0, 0.0, 0.0), converter=_array)
-    shininess: jax.Array = eqx.field(default=0.0, converter=_array)
+    emission: jax.Array = field(default=(0.0, 0.0, 0.0), converter=_array)
+    ambient: jax.Array = field(default=_GREY02, converter=_array)
+    diffuse: jax.Array = field(default=(0.8, 0.8, 0.8), converter=_array)
+    specular: jax.Array = field(default=(0.0, 0.0, 0.0), converter=_array)
+    shininess: jax.Array = field(default=0.0, converter=_array)
 
     def __check_init__(self):
         for name in ("emission", "ambient", "diffuse", "specular"):
@@ -90,7 +91,7 @@ class Material(eqx.Module):
         _check("Material", "shininess", self.shininess, (), *RANGES["shininess"])
 
 
-class Light(eqx.Module):
+class Light(Record):
     """One light source (glLight).  Defaults are GL's LIGHT0: a white directional light.
 
     `position` is homogeneous: w = 0 is a directional light shining along -xyz (towards
@@ -99,14 +100,14 @@ class Light(eqx.Module):
     (k0, k1, k2) of 1 / (k0 + k1 d + k2 d^2).
     """
 
-    position: jax.Array = eqx.field(default=(0.0, 0.0, 1.0, 0.0), converter=_array)
-    ambient: jax.Array = eqx.field(default=(0.0, 0.0, 0.0), converter=_array)
-    diffuse: jax.Array = eqx.field(default=(1.0, 1.0, 1.0), converter=_array)
-    specular: jax.Array = eqx.field(default=(1.0, 1.0, 1.0), converter=_array)
-    spot_direction: jax.Array = eqx.field(default=(0.0, 0.0, -1.0), converter=_array)
-    spot_exponent: jax.Array = eqx.field(default=0.0, converter=_array)
-    spot_cutoff: jax.Array = eqx.field(default=180.0, converter=_array)
-    attenuation: jax.Array = eqx.field(default=(1.0, 0.0, 0.0), converter=_array)
+    position: jax.Array = field(default=(0.0, 0.0, 1.0, 0.0), converter=_array)
+    ambient: jax.Array = field(default=(0.0, 0.0, 0.0), converter=_array)
+    diffuse: jax.Array = field(default=(1.0, 1.0, 1.0), converter=_array)
+    specular: jax.Array = field(default=(1.0, 1.0, 1.0), converter=_array)
+    spot_direction: jax.Array = field(default=(0.0, 0.0, -1.0), converter=_array)
+    spot_exponent: jax.Array = field(default=0.0, converter=_array)
+    spot_cutoff: jax.Array = field(default=180.0, converter=_array)
+    attenuation: jax.Array = field(default=(1.0, 0.0, 0.0), converter=_array)
 
     def __check_init__(self):
         _check("Light", "position", self.position, (4,), -math.inf)
@@ -144,7 +145,7 @@ class Light(eqx.Module):
             raise ValueError("`Light.spot_direction` must be non-zero; got [0, 0, 0]")
 
 
-class LightModel(eqx.Module):
+class LightModel(Record):
     """Scene-wide lighting state (glLightModel) and how the final colour is produced.
 
     `local_viewer`: the half vector uses the true direction to the eye (GL_LIGHT_MODEL_
@@ -155,10 +156,10 @@ class LightModel(eqx.Module):
     whatever the projection.
     """
 
-    ambient: jax.Array = eqx.field(default=_GREY02, converter=_array)
-    local_viewer: bool = eqx.field(default=False, static=True)
-    clamp: bool = eqx.field(default=True, static=True)
-    orthographic_unattenuated: bool = eqx.field(default=False, static=True)
+    ambient: jax.Array = field(default=_GREY02, converter=_array)
+    local_viewer: bool = field(default=False, static=True)
+    clamp: bool = field(default=True, static=True)
+    orthographic_unattenuated: bool = field(default=False, static=True)
 
     def __check_init__(self):
         _colour("LightModel", "ambient", self.ambient)

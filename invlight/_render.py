@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,6 +38,7 @@ from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
 from ._scene import SHADINGS
 from ._shade import _interleave, shade_basis_soa, shade_soa
+from .pytree import Record, combine, field, filter_jit, partition, replace
 
 __all__ = [
     "Chunk",
@@ -57,7 +57,7 @@ __all__ = [
 _IDENTITY = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
 
 
-class Chunk(eqx.Module):
+class Chunk(Record):
     """Points shaded together, in the frame that `frame` (static, world -> frame) names.
 
     Structure of arrays: a vector field is a tuple (x, y, z) of (M,) arrays.  fragment: the
@@ -70,16 +70,16 @@ class Chunk(eqx.Module):
     normals: tuple[jax.Array, jax.Array, jax.Array]  # (M,) each
     eye: tuple[jax.Array, jax.Array, jax.Array] | None  # unit vectors to the eye; None: GL's
     orthographic: jax.Array | bool  # (M,) per point, or one bool
-    frame: tuple[tuple[float, ...], ...] = eqx.field(static=True)
+    frame: tuple[tuple[float, ...], ...] = field(static=True)
     corners: tuple[jax.Array, jax.Array, jax.Array] | None = None  # (K,) indices each
     weights: tuple[jax.Array, jax.Array, jax.Array] | None = None  # (K,) barycentrics each
 
 
-class Frames(eqx.Module):
+class Frames(Record):
     """All views' shading inputs; `counts` (static) is each view's number of pixels."""
 
     chunks: list[Chunk]
-    counts: tuple[int, ...] = eqx.field(static=True)
+    counts: tuple[int, ...] = field(static=True)
 
 
 def _static(m) -> tuple[tuple[float, ...], ...]:
@@ -103,7 +103,7 @@ def light_to_eye(light: Light, view) -> Light:
     the full matrix, its spot direction by the upper-left 3x3."""
     view = np.asarray(view, np.float64)
     moved = (_transform(view, light.position), _transform(view[:3, :3], light.spot_direction))
-    return eqx.tree_at(lambda li: (li.position, li.spot_direction), light, moved)
+    return replace(light, position=moved[0], spot_direction=moved[1])
 
 
 def gbuffers(scene) -> list[GBuffer]:
@@ -202,8 +202,8 @@ def on_device(tree):
     """`tree` with its NumPy arrays put on the device, in one transfer (one by one, the
     puts cost more than building the arrays).  Arrays are converted by NumPy first: a
     conversion on the device would compile a small program per shape."""
-    arrays, rest = eqx.partition(tree, eqx.is_array)
-    return eqx.combine(jax.device_put(arrays), rest)
+    arrays, rest = partition(tree)
+    return combine(jax.device_put(arrays), rest)
 
 
 def _chunk(scene, members, mode, dtype) -> Chunk:
@@ -318,7 +318,7 @@ def render(scene, *, mode: str | None = None, dtype=jnp.float32, gbufs=None, fra
     return [gb.scatter(np.asarray(c)) for gb, c in zip(gbufs, colours)]
 
 
-@eqx.filter_jit
+@filter_jit
 def _colours(material, lights, light_model, frames):
     # The records are arguments (traced: the general path), so that rendering a scene
     # again, or another scene of the same shapes, reuses the compiled function.

@@ -97,9 +97,10 @@ def test_without_the_cache_nothing_is_kept(folder, cache_off):
     assert invlight.cache_folder("gbuffers") is None
 
 
-def test_a_repeat_fit_imports_no_mesh_image_or_solver_library(tmp_path, folder):
-    """Its mesh and G-buffers come from the cache, its metrics are NumPy, its solver's
-    step is a kept program: no trimesh, scipy's image modules, optimistix or lineax."""
+def test_a_repeat_fit_imports_no_mesh_image_solver_or_tracing_library(tmp_path, folder):
+    """Its mesh and G-buffers come from the cache, its metrics are NumPy, its programs
+    are kept (its records are `invlight.pytree` records): no trimesh, scipy's image
+    modules, optimistix, lineax or equinox."""
     env = {**os.environ, "INVLIGHT_CACHE_DIR": str(tmp_path / "cache")}
     fit = [sys.executable, "-X", "importtime", "-m", "invlight.cli", "fit", str(folder)]
     first = subprocess.run(
@@ -107,7 +108,7 @@ def test_a_repeat_fit_imports_no_mesh_image_or_solver_library(tmp_path, folder):
     )
     assert first.returncode == 0, first.stderr[-2000:]
     # The first run reads the mesh, casts the rays and traces the solver's step.
-    for module in (" trimesh", " optimistix", " lineax"):
+    for module in (" trimesh", " optimistix", " lineax", " equinox"):
         assert module in first.stderr
     again = subprocess.run(
         fit + ["--out", str(tmp_path / "b.json")], env=env, capture_output=True, text=True
@@ -116,7 +117,8 @@ def test_a_repeat_fit_imports_no_mesh_image_or_solver_library(tmp_path, folder):
     imported = {
         line.rsplit("|", 1)[-1].strip() for line in again.stderr.splitlines() if "|" in line
     }
-    for module in ("trimesh", "scipy.spatial", "scipy.ndimage", "skimage", "optimistix", "lineax"):
+    libraries = ("trimesh", "scipy.spatial", "scipy.ndimage", "skimage", "optimistix", "lineax")
+    for module in libraries + ("equinox",):
         assert module not in imported
     a, b = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("a.json", "b.json"))
     assert [p["value"] for p in a] == [p["value"] for p in b]
