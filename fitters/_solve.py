@@ -508,9 +508,10 @@ def _optimistix_steps(solver, objective, z0, args, limit):
 # --- the cutoff's search ------------------------------------------------------------------
 
 
-@filter_jit
+@program
 def _costs(residuals, value_rows, problem):
-    """The exact cost at each row of values (one forward evaluation each, in sequence)."""
+    """The exact cost at each row of values (one forward evaluation each, in sequence): a
+    kept program, as the products are (a repeat fit traces nothing)."""
 
     def one(v):
         r = residuals(v, problem, None)
@@ -535,7 +536,7 @@ def search_cutoff(space: Space, k, u, problem, dtype, span=0.5, n=41, rounds=4):
         rows = np.tile(u, (n, 1))
         rows[:, k] = [p.to_unconstrained(c, nudge=False) for c in grid]
         values = np.stack([space.values_at(row) for row in rows])
-        cost = np.asarray(_costs(space.residuals, jnp.asarray(values, dtype), problem))
+        cost = np.asarray(_costs(space.residuals, np.asarray(values, dtype), problem))
         best = np.flatnonzero(cost <= cost.min() * (1 + 1e-12) + 1e-300)
         lo, hi = grid[max(best[0] - 1, 0)], grid[min(best[-1] + 1, n - 1)]
         value = float(0.5 * (grid[best[0]] + grid[best[-1]]))
