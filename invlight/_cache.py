@@ -23,15 +23,13 @@ import hashlib
 import importlib.metadata
 import os
 import re
+import shutil
 import sys
 import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
-
-from ._errors import InvlightError
-from ._image import write_atomically
 
 __all__ = [
     "CACHE_ENV",
@@ -47,6 +45,7 @@ CACHE_ENV = "INVLIGHT_CACHE_DIR"
 NO_CACHE_ENV = "INVLIGHT_NO_CACHE"
 MAX_BYTES = 2 << 30  # the oldest entries are evicted beyond this
 MAX_ARRAY_BYTES = 1 << 30  # per folder of `cached_arrays`, likewise
+_NAMES = "names.txt"  # an entry of `cached_arrays`: its arrays' names, one a line
 _CORRUPT = re.compile(r"Error reading persistent compilation cache entry for '([^']+)'")
 
 
@@ -136,9 +135,11 @@ def cached_arrays(name: str, parts, compute) -> dict:
     """`compute()` (a dict of NumPy arrays), kept in the cache folder `name` under the key
     of `parts` (bytes or arrays: what it is computed from) and of the code that computes it
     (invlight's source, trimesh's version): read back when it is there, else computed and
-    written (atomically; nothing when the cache is off or cannot be written).  An
-    unreadable entry is removed and computed anew, with one warning.  The folder keeps its
-    newest entries up to MAX_ARRAY_BYTES."""
+    written (atomically; nothing when the cache is off or cannot be written).  An entry is
+    a folder of `.npy` files, read back memory-mapped and read-only (an `.npz` archive
+    would be read whole and checksummed: 0.1-0.2 s for a set's G-buffers).  An unreadable
+    entry is removed and computed anew, with one warning.  The folder keeps its newest
+    entries up to MAX_ARRAY_BYTES."""
     folder = cache_folder(name)
     path = None
     if folder is not None:
@@ -151,30 +152,51 @@ def cached_arrays(name: str, parts, compute) -> dict:
             )
             key.update(f"{part.dtype} {part.shape}".encode())
             key.update(part)
-        path = folder / f"{key.hexdigest()}.npz"
-    if path is not None and path.exists():
+        path = folder / key.hexdigest()
+    if path is not None and path.is_dir():
         try:
-            with np.load(path) as entry:
-                return {k: entry[k] for k in entry.files}
+            names = (path / _NAMES).read_text().split("\n")
+            return {k: _mapped(path / f"{k}.npy") for k in names}
         except Exception as e:  # noqa: BLE001 - any unreadable entry is computed anew
-            path.unlink(missing_ok=True)
+            shutil.rmtree(path, ignore_errors=True)
             print(f"warning: {path}: unreadable ({e}); removed, computing anew", file=sys.stderr)
     arrays = compute()
     # (An entry larger than the folder may hold is not written: it would be evicted at once.)
     if path is not None and sum(np.asarray(a).nbytes for a in arrays.values()) <= MAX_ARRAY_BYTES:
         try:
-            write_atomically(path, lambda tmp: np.savez(tmp, **arrays))
+            _write_entry(path, arrays)
             _evict(folder, MAX_ARRAY_BYTES)
-        except (InvlightError, OSError):
+        except OSError:
             pass
     return arrays
 
 
+def _mapped(path: Path) -> np.ndarray:
+    """The array in the `.npy` file `path`, memory-mapped read-only (a plain ndarray)."""
+    return np.asarray(np.load(path, mmap_mode="r", allow_pickle=False))
+
+
+def _write_entry(path: Path, arrays: dict) -> None:
+    """`arrays` as the folder `path` of `<name>.npy` files and the list of their names,
+    whole or not at all: written under a temporary name and renamed (a reader never sees
+    part of an entry)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        for k, a in arrays.items():
+            np.save(tmp / f"{k}.npy", np.asarray(a), allow_pickle=False)
+        (tmp / _NAMES).write_text("\n".join(arrays))
+        os.rename(tmp, path)  # (fails if another process wrote it meanwhile: theirs stays)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _evict(folder: Path, limit: int) -> None:
     """Remove the oldest entries of `folder` beyond `limit` bytes in all."""
-    entries = sorted(folder.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True)
+    entries = [e for e in folder.iterdir() if e.is_dir() and not e.name.startswith(".")]
+    entries.sort(key=lambda e: e.stat().st_mtime, reverse=True)
     total = 0
     for entry in entries:
-        total += entry.stat().st_size
+        total += sum(f.stat().st_size for f in entry.iterdir())
         if total > limit:
-            entry.unlink(missing_ok=True)
+            shutil.rmtree(entry, ignore_errors=True)

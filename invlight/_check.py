@@ -100,9 +100,13 @@ def _median3(x: np.ndarray, rows: int = 256) -> np.ndarray:
     w = x.shape[1]
     for r in range(0, x.shape[0], rows):
         h = min(rows, x.shape[0] - r)
-        p = [padded[r + i : r + i + h, j : j + w] for i in range(3) for j in range(3)]
+        # In place, in ten buffers: fresh arrays would each fault in new pages.
+        p = [padded[r + i : r + i + h, j : j + w].copy() for i in range(3) for j in range(3)]
+        low = np.empty_like(p[0])
         for a, b in _MEDIAN9:
-            p[a], p[b] = np.minimum(p[a], p[b]), np.maximum(p[a], p[b])
+            np.minimum(p[a], p[b], out=low)
+            np.maximum(p[a], p[b], out=p[b])
+            p[a], low = low, p[a]
         out[r : r + h] = p[4]
     return out
 

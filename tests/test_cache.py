@@ -45,21 +45,26 @@ def test_a_mesh_holds_read_only_arrays():
         Mesh(sphere.vertices, sphere.faces[:, :2])
 
 
+def _entries(folder):
+    """A `cached_arrays` folder's entries (one folder of .npy files each)."""
+    return [e for e in folder.iterdir() if e.is_dir() and not e.name.startswith(".")]
+
+
 def test_a_repeat_load_reads_the_cache(cache_on, folder):
     first = invlight.load_scene(folder / "scene.json")
-    (entry,) = (cache_on / "meshes").glob("*.npz")
+    (entry,) = _entries(cache_on / "meshes")
     gbufs = invlight.gbuffers(first)
-    assert len(list((cache_on / "gbuffers").glob("*.npz"))) == 1
+    assert len(_entries(cache_on / "gbuffers")) == 1
     again = invlight.load_scene(folder / "scene.json")
     np.testing.assert_array_equal(again.mesh.vertices, first.mesh.vertices)
     np.testing.assert_array_equal(again.vertex_normals, first.vertex_normals)
     _same_gbuffers(invlight.gbuffers(again), gbufs)
-    assert len(list((cache_on / "gbuffers").glob("*.npz"))) == 1
+    assert len(_entries(cache_on / "gbuffers")) == 1
     # Another camera is another entry, not the stale one.
     view = again.views[0]
     moved = again.replace(views=(dataclasses.replace(view, width=30),))
     assert invlight.gbuffers(moved)[0].width == 30
-    assert len(list((cache_on / "gbuffers").glob("*.npz"))) == 2
+    assert len(_entries(cache_on / "gbuffers")) == 2
 
 
 def test_an_edited_mesh_file_is_read_anew(cache_on, tmp_path, folder):
@@ -69,14 +74,17 @@ def test_an_edited_mesh_file_is_read_anew(cache_on, tmp_path, folder):
     invlight.save_scene(moved, here / "scene.json")
     loaded = invlight.load_scene(here / "scene.json")
     np.testing.assert_allclose(loaded.mesh.vertices, scene.mesh.vertices * 1.5)
-    assert len(list((cache_on / "meshes").glob("*.npz"))) == 2
+    assert len(_entries(cache_on / "meshes")) == 2
 
 
 def test_an_unreadable_entry_is_computed_anew(cache_on, folder, capfd):
     scene = invlight.load_scene(folder / "scene.json")
     gbufs = invlight.gbuffers(scene)
-    for entry in cache_on.glob("*/*.npz"):
-        entry.write_bytes(b"not an npz")
+    (mesh,) = _entries(cache_on / "meshes")
+    for array in mesh.glob("*.npy"):
+        array.write_bytes(b"not an npy")
+    (views,) = _entries(cache_on / "gbuffers")
+    next(views.glob("*.npy")).unlink()  # an entry with an array missing
     again = invlight.load_scene(folder / "scene.json")
     _same_gbuffers(invlight.gbuffers(again), gbufs)
     err = capfd.readouterr().err
@@ -89,7 +97,7 @@ def test_an_entry_larger_than_the_folder_is_not_written(cache_on, folder, monkey
     monkeypatch.setattr(invlight._cache, "MAX_ARRAY_BYTES", 1000)
     scene = invlight.load_scene(folder / "scene.json")  # (its mesh: over 1000 bytes)
     invlight.gbuffers(scene)
-    assert not list(cache_on.glob("*/*.npz"))
+    assert not list(cache_on.glob("*/*/names.txt"))
 
 
 def test_without_the_cache_nothing_is_kept(folder, cache_off):
