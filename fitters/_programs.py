@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import importlib
+import platform
 import sys
 import threading
 from collections import OrderedDict
@@ -31,7 +31,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.experimental import serialize_executable
 
 from invlight import InvlightError, cache_folder, source_digest, write_atomically
 from invlight.pytree import combine, is_array, partition
@@ -78,23 +80,28 @@ class Program:
         loaded) and lowered now, compiled on a worker thread."""
         leaves, entry = self._entry(residuals, args)
         if entry[1] is None:
-            # Lowered here: JAX's settings (x64) are the calling thread's.
-            lowered = jax.jit(entry[0].call).lower(*leaves)
+            exported, path = entry[0], entry[2]
+            kept = None if path is None else path.with_name(f"{path.stem}-{_machine()}.xla")
+            if kept is not None and kept.exists():
+                job = functools.partial(_load, kept, exported, leaves, jax.config.jax_enable_x64)
+            else:
+                # Lowered here: JAX's settings (x64) are the calling thread's.
+                job = functools.partial(_compile, jax.jit(exported.call).lower(*leaves), kept)
             with self._lock:
                 if entry[1] is None:
-                    entry[1] = _COMPILER.submit(lowered.compile)
+                    entry[1] = _COMPILER.submit(job)
         return leaves, entry[1]
 
     def output_shapes(self, residuals, *args):
         """The shapes and dtypes of what the program returns for `args` (a pytree of
         `jax.ShapeDtypeStruct`), from its traced or loaded program: nothing is compiled or
         run."""
-        _, (exported, _) = self._entry(residuals, args)
+        exported = self._entry(residuals, args)[1][0]
         return jax.tree.unflatten(exported.out_tree, exported.out_avals)
 
     def _entry(self, residuals, args):
-        """(the arrays of `args`, [the exported program, the Future of its compiled code,
-        None until `prepare`]).
+        """(the arrays of `args`, [the exported program, the Future of its compiled code
+        (None until `prepare`), the exported program's file (None: the cache is off)]).
         The program of an earlier call is found by its residual object (kept alive with
         the entry, so that its id stays its own), the arguments' structure, their
         non-array leaves and the arrays' shapes and dtypes: no hashing of descriptions per
@@ -119,7 +126,9 @@ class Program:
             with self._lock:
                 entry = self._compiled.get(key)
             if entry is None:
-                entry = [self._exported(key, residuals, static, d_treedef, leaves), None]
+                folder = cache_folder("programs")
+                path = None if folder is None else folder / f"{self.name}-{key}.jaxexport"
+                entry = [self._exported(path, residuals, static, d_treedef, leaves), None, path]
             found = (residuals, entry)
             with self._lock:
                 _put(self._compiled, key, entry)
@@ -129,9 +138,9 @@ class Program:
     def _forget(self, future: Future) -> None:
         """Drop a program whose compile failed, so that a later call tries again."""
         with self._lock:
-            for key in [k for k, (_, f) in self._compiled.items() if f is future]:
+            for key in [k for k, e in self._compiled.items() if e[1] is future]:
                 del self._compiled[key]
-            for key in [k for k, (_, (_, f)) in self._recent.items() if f is future]:
+            for key in [k for k, (_, e) in self._recent.items() if e[1] is future]:
                 del self._recent[key]
 
     def key(self, residuals, static, treedef, leaves) -> str:
@@ -148,9 +157,7 @@ class Program:
         )
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:40]
 
-    def _exported(self, key, residuals, static, treedef, leaves):
-        folder = cache_folder("programs")
-        path = None if folder is None else folder / f"{self.name}-{key}.jaxexport"
+    def _exported(self, path, residuals, static, treedef, leaves):
         if path is not None and path.exists():
             try:
                 return jax.export.deserialize(bytearray(path.read_bytes()))
@@ -169,13 +176,102 @@ class Program:
 
 
 @functools.cache
-def warm_up() -> None:
-    """Start, on a worker thread, what the first lowering of a program waits for: on the
-    CPU, jaxlib initialises its LAPACK (for any `jax.export` program) from scipy.linalg,
-    an import of 0.2-0.3 s that the caller's reading of its inputs can hide (`fit` calls
-    this first; the `invlight` command before it reads the scene)."""
-    if jax.default_backend() == "cpu":
-        _COMPILER.submit(importlib.import_module, "scipy.linalg")
+def warm_up() -> Future:
+    """Start, on a worker thread, what the first lowering of a program, or the first run of
+    a kept executable, waits for: on the CPU, jaxlib's LAPACK (the step's Cholesky), which
+    JAX initialises from scipy.linalg, an import of 0.2-0.3 s, when it first lowers a
+    linear-algebra operation; a kept executable is not lowered, and without it would call
+    a null function.  The caller's reading of its inputs hides the wait (`fit` calls this
+    first; the `invlight` command before it reads the scene)."""
+    if jax.default_backend() != "cpu":
+        done: Future = Future()
+        done.set_result(None)
+        return done
+    return _COMPILER.submit(_initialize_lapack)
+
+
+def _initialize_lapack() -> None:
+    """What JAX's first lowering of a LAPACK call does (jaxlib's LAPACK from scipy's),
+    without the lowering; by a lowering where jaxlib does not offer it."""
+    try:
+        from jaxlib import lapack
+
+        lapack._lapack.initialize()
+    except (ImportError, AttributeError):
+        jax.jit(jnp.linalg.cholesky).lower(np.eye(1))
+
+
+# The executables of programs are kept beside them (`<name>-<key>-<machine>.xla`): a repeat
+# loads one without lowering its program or hashing it for JAX's cache (0.1-0.2 s each
+# here).  Only a fresh compile is kept: one that JAX read from its own cache serializes
+# without its code (jaxlib 0.10: "Function ... not found" when run).
+_JAX_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+_hits = threading.local()
+
+
+def _count_hit(event: str, **_) -> None:
+    if event == _JAX_CACHE_HIT:
+        _hits.count = getattr(_hits, "count", 0) + 1
+
+
+jax.monitoring.register_event_listener(_count_hit)
+
+
+def _compile(lowered, kept: Path | None):
+    """`lowered` compiled, and its executable kept at `kept` (not when None, nor when JAX's
+    cache gave it)."""
+    before = getattr(_hits, "count", 0)
+    compiled = lowered.compile()
+    if kept is not None and getattr(_hits, "count", 0) == before:
+        try:
+            _keep(kept, serialize_executable.serialize(compiled)[0])
+        except Exception:  # noqa: BLE001 - a backend that cannot serialize: only not kept
+            pass
+    return compiled
+
+
+def _load(kept: Path, exported, leaves, x64: bool):
+    """The executable kept at `kept` of `exported`'s program for `leaves` (checked at its
+    first call: `_Kept`); an unreadable one is removed and the program lowered (with x64
+    as the caller had it) and compiled anew (one warning)."""
+    warm_up().result()  # (LAPACK first: the executable may call it)
+    try:
+        compiled = serialize_executable.deserialize_and_load(
+            kept.read_bytes(), jax.tree.structure((tuple(leaves), {})), exported.out_tree
+        )
+        return _Kept(compiled, kept, exported, x64)
+    except Exception as e:  # noqa: BLE001 - any unreadable entry is compiled anew
+        _unreadable(kept, e)
+    with jax.enable_x64(x64):
+        return _compile(jax.jit(exported.call).lower(*leaves), kept)
+
+
+def _unreadable(kept: Path, e: Exception) -> None:
+    kept.unlink(missing_ok=True)
+    print(f"warning: {kept}: unreadable ({e}); removed, compiling anew", file=sys.stderr)
+
+
+class _Kept:
+    """A kept executable as read back: its first call runs to the end, and one that fails
+    there is removed and its program compiled anew (one warning), so that a bad file costs
+    a compile, never a fit."""
+
+    def __init__(self, compiled, kept: Path, exported, x64: bool):
+        self.compiled, self.kept, self.exported, self.x64 = compiled, kept, exported, x64
+        self.checked = False
+
+    def __call__(self, *leaves):
+        if self.checked:
+            return self.compiled(*leaves)
+        try:
+            out = jax.block_until_ready(self.compiled(*leaves))
+        except jax.errors.JaxRuntimeError as e:
+            _unreadable(self.kept, e)
+            with jax.enable_x64(self.x64):
+                self.compiled = jax.jit(self.exported.call).lower(*leaves).compile()
+            out = self.compiled(*leaves)
+        self.checked = True
+        return out
 
 
 def _put(cache: OrderedDict, key, value, size: int = 64) -> None:
@@ -195,7 +291,7 @@ def _keep(path: Path, data: bytes) -> None:
     be written is only not used (JAX's cache reports it)."""
     try:
         write_atomically(path, lambda tmp: tmp.write_bytes(data))
-        entries = sorted(path.parent.glob("*.jaxexport"), key=lambda p: p.stat().st_mtime)
+        entries = sorted(path.parent.glob(f"*{path.suffix}"), key=lambda p: p.stat().st_mtime)
         for old in entries[:-KEEP]:
             old.unlink(missing_ok=True)
     except (InvlightError, OSError):
@@ -208,3 +304,18 @@ def _environment() -> str:
     and fitters, the versions of what traces it, the backend, the x64 switch."""
     versions = ("jax", "jaxlib", "equinox")
     return f"{source_digest(_SOURCES, versions)} {jax.default_backend()}"
+
+
+@functools.cache
+def _machine() -> str:
+    """What a compiled executable depends on beyond its program: the device, and the
+    processor's features (XLA:CPU compiles for the host's instruction set: a cache folder
+    shared by two machines must not hand one the other's code)."""
+    device = jax.devices()[0]
+    parts = [platform.machine(), device.platform, device.device_kind]
+    try:
+        with open("/proc/cpuinfo") as f:  # (Linux; elsewhere the device names it)
+            parts += sorted({line for line in f if line.startswith(("flags", "Features"))})
+    except OSError:
+        pass
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]

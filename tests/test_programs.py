@@ -3,6 +3,9 @@ structure, loaded after, told apart by everything the trace depends on."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -13,7 +16,7 @@ import data_synth
 import fitters
 import invlight
 from fitters._analysis import value_gram
-from fitters._programs import Program
+from fitters._programs import Program, _Kept
 
 
 class Static:
@@ -87,6 +90,73 @@ def test_an_unreadable_program_is_traced_anew(cache, capfd):
     assert float(Program(fn)(Static(2.0), x, pair)) == 26.0
     assert "unreadable" in capfd.readouterr().err and len(traces) == 2
     assert entry.read_bytes() != b"not a program"  # stored again
+
+
+def test_a_fresh_compile_is_kept_and_another_program_runs_it(cache, capfd):
+    traces, fn = _counting()
+    x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
+    assert float(Program(fn)(Static(2.0), x, pair)) == 26.0
+    (kept,) = cache.glob("scaled_sum-*.xla")  # beside its program, by machine
+    again = Program(fn)
+    _, future = again.prepare(Static(2.0), x, pair)
+    assert isinstance(future.result(), _Kept)  # read back: not lowered, not compiled
+    assert float(again(Static(2.0), x, pair)) == 26.0
+    assert float(again(Static(2.0), x + 1, pair)) == 36.0
+    assert len(traces) == 1 and "warning" not in capfd.readouterr().err
+
+
+def test_an_unreadable_executable_costs_a_compile(cache, capfd):
+    traces, fn = _counting()
+    x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
+    assert float(Program(fn)(Static(2.0), x, pair)) == 26.0
+    (kept,) = cache.glob("scaled_sum-*.xla")
+    kept.write_bytes(b"not an executable")
+    assert float(Program(fn)(Static(2.0), x, pair)) == 26.0
+    assert capfd.readouterr().err.count("removed, compiling anew") == 1
+    assert kept.read_bytes() != b"not an executable" and len(traces) == 1  # kept anew
+
+
+# (In a process of its own: JAX decides once per process whether its cache is used.)
+_WITHOUT_CODE = """
+import sys
+import jax, jax.numpy as jnp
+from jax.experimental import serialize_executable
+import invlight
+from fitters._programs import Program
+
+invlight.enable_compilation_cache(sys.argv[1])
+
+def scaled_sum(static, x):
+    return static.scale * jnp.sum(x)
+
+class Static:
+    scale = 2.0
+    def key(self):
+        return "scale 2.0"
+
+x = jnp.arange(5.0)
+first = Program(scaled_sum)
+leaves, _ = first.prepare(Static(), x)
+assert float(first(Static(), x)) == 20.0
+(exported, _, path) = next(iter(first._compiled.values()))
+(kept,) = path.parent.glob("scaled_sum-*.xla")
+# What JAX's cache serves (its in-memory caches cleared) serializes without its code:
+jax.clear_caches()
+from_cache = jax.jit(exported.call).lower(*leaves).compile()
+kept.write_bytes(serialize_executable.serialize(from_cache)[0])
+assert float(Program(scaled_sum)(Static(), x)) == 20.0  # checked at its first call
+assert not kept.exists()  # removed; and JAX's cache served the compile: not kept
+"""
+
+
+def test_an_executable_without_its_code_costs_a_compile(tmp_path):
+    run = subprocess.run(
+        [sys.executable, "-c", _WITHOUT_CODE, str(tmp_path / "cache")],
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stderr.count("removed, compiling anew") == 1 and "not found" in run.stderr
 
 
 def test_without_the_cache_nothing_is_written(tmp_path, cache_off):
