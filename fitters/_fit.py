@@ -70,7 +70,6 @@ def fit(
     InvlightError.
     """
     t0 = time.perf_counter()
-    warm_up()
     scene = scene if isinstance(scene, Scene) else load_scene(scene)
     images = load_images(scene) if images is None else images
     settings = _settings(
@@ -106,6 +105,7 @@ def fit(
         )
         first = problem(settings.levels[0], jnp.float64)
         levels = [problem(f, settings.jdtype) for f in settings.levels]
+        warm_up()  # (here: its import overlaps the programs, not the reading of the inputs)
         _prepare(settings, residuals, solving, [first, whole], levels)
         begin = start(scene, params, residuals, first)
         if not begin.active:

@@ -179,10 +179,12 @@ class Program:
 def warm_up() -> Future:
     """Start, on a worker thread, what the first lowering of a program, or the first run of
     a kept executable, waits for: on the CPU, jaxlib's LAPACK (the step's Cholesky), which
-    JAX initialises from scipy.linalg, an import of 0.2-0.3 s, when it first lowers a
+    JAX initialises from scipy.linalg, an import of 0.2-0.4 s, when it first lowers a
     linear-algebra operation; a kept executable is not lowered, and without it would call
-    a null function.  The caller's reading of its inputs hides the wait (`fit` calls this
-    first; the `invlight` command before it reads the scene)."""
+    a null function.  `fit` calls this when it has built its problems, just before it
+    prepares its programs: the import then runs while the programs are traced or loaded
+    and the start evaluates (XLA releases the GIL), not against the reading of the inputs,
+    which it slowed (0.2 s of a repeat fit here, none of a first)."""
     if jax.default_backend() != "cpu":
         done: Future = Future()
         done.set_result(None)
@@ -234,7 +236,6 @@ def _load(kept: Path, exported, leaves, x64: bool):
     """The executable kept at `kept` of `exported`'s program for `leaves` (checked at its
     first call: `_Kept`); an unreadable one is removed and the program lowered (with x64
     as the caller had it) and compiled anew (one warning)."""
-    warm_up().result()  # (LAPACK first: the executable may call it)
     try:
         compiled = serialize_executable.deserialize_and_load(
             kept.read_bytes(), jax.tree.structure((tuple(leaves), {})), exported.out_tree
@@ -263,6 +264,7 @@ class _Kept:
     def __call__(self, *leaves):
         if self.checked:
             return self.compiled(*leaves)
+        warm_up().result()  # (LAPACK first: the executable may call it)
         try:
             out = jax.block_until_ready(self.compiled(*leaves))
         except jax.errors.JaxRuntimeError as e:

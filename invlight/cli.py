@@ -521,7 +521,6 @@ def _fit(a) -> int:
         _check_writable(a.report, "--report", "folder")
     jax.config.update("jax_enable_x64", True)
     _compilation_cache(a)
-    fitters.warm_up()  # (while the scene, its images and G-buffers are read)
     scene = load_scene(scene_path)
     _protect_inputs(a.out, scene, scene_path)
     images = load_images(scene)
