@@ -113,7 +113,9 @@ def test_an_unreadable_executable_costs_a_compile(cache, capfd):
     kept.write_bytes(b"not an executable")
     assert float(Program(fn)(Static(2.0), x, pair)) == 26.0
     assert capfd.readouterr().err.count("removed, compiling anew") == 1
-    assert kept.read_bytes() != b"not an executable" and len(traces) == 1  # kept anew
+    # Removed, and kept anew unless JAX's own cache served the compile (then not kept).
+    assert not kept.exists() or kept.read_bytes() != b"not an executable"
+    assert len(traces) == 1
 
 
 # (In a process of its own: JAX decides once per process whether its cache is used.)
