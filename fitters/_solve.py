@@ -303,7 +303,7 @@ def _advance(solver: LeastSquares, state, f, grad, hessian, fresh):
     import equinox as eqx  # (tracing only, as optimistix)
 
     form = solver.form()
-    first = form.init(jnp.zeros_like(grad))
+    first = _cast_floats(form.init(jnp.zeros_like(grad)), grad.dtype)  # (as `_flat` gives it)
     dynamic, static = eqx.partition(first, eqx.is_array)
     given = jax.tree.unflatten(jax.tree.structure(dynamic), state)
     dynamic = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), dynamic, given)
