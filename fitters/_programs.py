@@ -5,8 +5,10 @@ more than a fit's whole solve on small sets, and JAX's persistent compilation ca
 not save it: that cache stores compiled code, keyed by the lowered program, which has to
 be traced first.  So when that cache is on (`jax_compilation_cache_dir`: the `invlight`
 command turns it on, see invlight's `_cache`), the lowered program itself is kept beside
-it, in `programs/`, as a `jax.export` artifact; a later process with the same structure
-loads it (a few ms) and the compiled code comes from JAX's cache.
+it, in `programs/`, as a `jax.export` artifact, and with it the executable of its fresh
+compile (`<name>-<key>-<machine>.xla`); a later process with the same structure loads
+the program (a few ms) and runs the executable without lowering anything (or, where none
+was kept, compiles it from JAX's cache).
 
 What a trace depends on makes the key (`Program.key`): invlight's and fitters' source,
 the versions of jax, jaxlib and equinox, the backend; the residual's records (the scene's
@@ -15,12 +17,14 @@ parameters and loss; and the structure, shapes and dtypes of the arrays.  The sa
 means the same program.  An unreadable entry is removed and traced anew (one warning); a
 folder that cannot be written is only not used.
 
-Compiling runs on a worker thread (XLA releases the GIL): `Program.prepare` traces now and
-returns, so that a first fit compiles its products and its solver's step side by side.
+Compiling (or reading a kept executable) runs on a worker thread (XLA releases the GIL):
+`Program.prepare` traces now and returns, so that a first fit compiles its products and
+its solver's step side by side.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import platform
@@ -55,8 +59,7 @@ class Program:
     def __init__(self, fn):
         self.fn = fn
         self.name = fn.__name__
-        # key -> (the exported program, the Future of its compiled code), the 64 newest
-        self._compiled: OrderedDict = OrderedDict()
+        self._compiled: OrderedDict = OrderedDict()  # key -> _Entry, the 64 newest
         self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, entry), 8
         self._lock = threading.Lock()  # (fits in threads of one process share the memos)
         functools.update_wrapper(self, fn)
@@ -77,35 +80,35 @@ class Program:
 
     def prepare(self, residuals, *args) -> tuple[list, Future]:
         """(the arrays of `args`, the program that takes them as a Future): traced (or
-        loaded) and lowered now, compiled on a worker thread."""
+        loaded) now; its kept executable read, or the program lowered now and compiled, on
+        a worker thread."""
         leaves, entry = self._entry(residuals, args)
-        if entry[1] is None:
-            exported, path = entry[0], entry[2]
-            kept = None if path is None else path.with_name(f"{path.stem}-{_machine()}.xla")
+        if entry.future is None:
+            kept = entry.kept
             if kept is not None and kept.exists():
-                job = functools.partial(_load, kept, exported, leaves, jax.config.jax_enable_x64)
+                x64 = jax.config.jax_enable_x64
+                job = functools.partial(_load, kept, entry.exported, leaves, x64)
             else:
                 # Lowered here: JAX's settings (x64) are the calling thread's.
-                job = functools.partial(_compile, jax.jit(exported.call).lower(*leaves), kept)
+                lowered = jax.jit(entry.exported.call).lower(*leaves)
+                job = functools.partial(_compile, lowered, kept)
             with self._lock:
-                if entry[1] is None:
-                    entry[1] = _COMPILER.submit(job)
-        return leaves, entry[1]
+                if entry.future is None:
+                    entry.future = _COMPILER.submit(job)
+        return leaves, entry.future
 
     def output_shapes(self, residuals, *args):
         """The shapes and dtypes of what the program returns for `args` (a pytree of
         `jax.ShapeDtypeStruct`), from its traced or loaded program: nothing is compiled or
         run."""
-        exported = self._entry(residuals, args)[1][0]
+        exported = self._entry(residuals, args)[1].exported
         return jax.tree.unflatten(exported.out_tree, exported.out_avals)
 
     def _entry(self, residuals, args):
-        """(the arrays of `args`, [the exported program, the Future of its compiled code
-        (None until `prepare`), the exported program's file (None: the cache is off)]).
-        The program of an earlier call is found by its residual object (kept alive with
-        the entry, so that its id stays its own), the arguments' structure, their
-        non-array leaves and the arrays' shapes and dtypes: no hashing of descriptions per
-        call."""
+        """(the arrays of `args`, their program's `_Entry`).  The program of an earlier
+        call is found by its residual object (kept alive with the entry, so that its id
+        stays its own), the arguments' structure, their non-array leaves and the arrays'
+        shapes and dtypes: no hashing of descriptions per call."""
         flat, treedef = jax.tree.flatten(args)
         arrays = [is_array(x) for x in flat]
         leaves = [x for x, a in zip(flat, arrays) if a]
@@ -128,7 +131,7 @@ class Program:
             if entry is None:
                 folder = cache_folder("programs")
                 path = None if folder is None else folder / f"{self.name}-{key}.jaxexport"
-                entry = [self._exported(path, residuals, static, d_treedef, leaves), None, path]
+                entry = _Entry(self._exported(path, residuals, static, d_treedef, leaves), path)
             found = (residuals, entry)
             with self._lock:
                 _put(self._compiled, key, entry)
@@ -138,9 +141,9 @@ class Program:
     def _forget(self, future: Future) -> None:
         """Drop a program whose compile failed, so that a later call tries again."""
         with self._lock:
-            for key in [k for k, e in self._compiled.items() if e[1] is future]:
+            for key in [k for k, e in self._compiled.items() if e.future is future]:
                 del self._compiled[key]
-            for key in [k for k, (_, e) in self._recent.items() if e[1] is future]:
+            for key in [k for k, (_, e) in self._recent.items() if e.future is future]:
                 del self._recent[key]
 
     def key(self, residuals, static, treedef, leaves) -> str:
@@ -173,6 +176,22 @@ class Program:
         if path is not None:
             _keep(path, exported.serialize())
         return exported
+
+
+@dataclasses.dataclass
+class _Entry:
+    """A program of one key: exported, and its compiled code once `prepare` asks for it."""
+
+    exported: jax.export.Exported
+    path: Path | None  # the exported program's file; None: the cache is off
+    future: Future | None = None  # of its compiled code
+
+    @property
+    def kept(self) -> Path | None:
+        """Where its executable is kept, for this machine."""
+        if self.path is None:
+            return None
+        return self.path.with_name(f"{self.path.stem}-{_machine()}.xla")
 
 
 @functools.cache
@@ -243,6 +262,12 @@ def _load(kept: Path, exported, leaves, x64: bool):
         return _Kept(compiled, kept, exported, x64)
     except Exception as e:  # noqa: BLE001 - any unreadable entry is compiled anew
         _unreadable(kept, e)
+    return _compile_anew(exported, leaves, x64, kept)
+
+
+def _compile_anew(exported, leaves, x64: bool, kept: Path):
+    """`exported`'s program for `leaves`, lowered with x64 as its caller had it (this may
+    be another thread) and compiled: what replaces a kept executable that is unusable."""
     with jax.enable_x64(x64):
         return _compile(jax.jit(exported.call).lower(*leaves), kept)
 
@@ -269,8 +294,7 @@ class _Kept:
             out = jax.block_until_ready(self.compiled(*leaves))
         except jax.errors.JaxRuntimeError as e:
             _unreadable(self.kept, e)
-            with jax.enable_x64(self.x64):
-                self.compiled = jax.jit(self.exported.call).lower(*leaves).compile()
+            self.compiled = _compile_anew(self.exported, leaves, self.x64, self.kept)
             out = self.compiled(*leaves)
         self.checked = True
         return out

@@ -140,7 +140,8 @@ x = jnp.arange(5.0)
 first = Program(scaled_sum)
 leaves, _ = first.prepare(Static(), x)
 assert float(first(Static(), x)) == 20.0
-(exported, _, path) = next(iter(first._compiled.values()))
+entry = next(iter(first._compiled.values()))
+exported, path = entry.exported, entry.path
 (kept,) = path.parent.glob("scaled_sum-*.xla")
 # What JAX's cache serves (its in-memory caches cleared) serializes without its code:
 jax.clear_caches()
