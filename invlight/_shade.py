@@ -17,8 +17,9 @@ Layout.  Inside, everything is structure-of-arrays: a vector field is a tuple (x
 3 would run ~4x slower, and rows stacked inside the graph cost far more; so the geometry of
 each light is computed once per point as a few (N,) factors (att*spot, its diffuse and
 specular shares), and each channel is a sum of those factors times per-light colour
-scalars.  Large inputs are shaded a block of `BLOCK` points at a time (`_blocked`), so
-that the intermediates XLA writes out stay in cache.  `shade_soa` is that kernel; `shade`
+scalars.  Large inputs are shaded a block of points at a time (`_blocked`), so that the
+intermediates XLA writes out stay in cache, in blocks large enough from 2^18 points on
+for XLA:CPU to share each among its threads.  `shade_soa` is that kernel; `shade`
 wraps it in GL's (N, 3) contract.
 """
 
@@ -258,33 +259,40 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
 
 
 BLOCK = 2048  # points per block of the blocked evaluation (see `shade_soa`)
+# `shade_soa`'s points per block from PARALLEL_POINTS points on: XLA:CPU splits a fusion
+# of that many elements across its threads, one of BLOCK runs on one (10^6 points,
+# float32, one spotlight, 2 cores: 108-119 M point-lights/s against 89-95).  Below it
+# large blocks lose (too few of them, and the overlapping last one costs more), and so
+# they do for `shade_basis_soa` under a fit's tangents (5 % slower at 380k points).
+PARALLEL_BLOCK = 65536
+PARALLEL_POINTS = 4 * PARALLEL_BLOCK
 
 
-def _blocked(fn, arrays, size: int, width: int = 1):
-    """fn(*arrays) for arrays with a leading axis of `size` * `width` (`width` entries per
-    point), a block of `BLOCK` points at a time when there are more: a loop that slices the
-    inputs and writes the outputs (a tuple of arrays, points first) in place, so that the
-    intermediates stay in cache (XLA:CPU writes to memory every intermediate that several
-    others use: over 10^6 points that costs more than the arithmetic).  The last block
-    overlaps the one before."""
-    if size <= BLOCK:
+def _blocked(fn, arrays, size: int, block: int = BLOCK):
+    """fn(*arrays) for arrays with a leading axis of `size` times a whole number of entries
+    per point, a block of `block` points at a time when there are more: a loop that slices
+    the inputs and writes the outputs (a tuple of arrays, points first) in place, so that
+    the intermediates stay in cache (XLA:CPU writes to memory every intermediate that
+    several others use: over 10^6 points that costs more than the arithmetic).  The last
+    block overlaps the one before."""
+    if size <= block:
         return fn(*arrays)
-    blocks = -(-size // BLOCK)
+    blocks = -(-size // block)
 
     def cut(x, start):
         w = len(x) // size
-        return jax.lax.dynamic_slice_in_dim(x, start * w, BLOCK * w)
+        return jax.lax.dynamic_slice_in_dim(x, start * w, block * w)
 
     def body(i, out):
-        start = jnp.minimum(i * BLOCK, size - BLOCK)
+        start = jnp.minimum(i * block, size - block)
         values = fn(*(cut(x, start) for x in arrays))
         return tuple(
-            jax.lax.dynamic_update_slice_in_dim(o, v, start * (len(v) // BLOCK), 0)
+            jax.lax.dynamic_update_slice_in_dim(o, v, start * (len(v) // block), 0)
             for o, v in zip(out, values)
         )
 
     shapes = jax.eval_shape(lambda *xs: fn(*(cut(x, 0) for x in xs)), *arrays)
-    out = tuple(jnp.zeros((size * (s.shape[0] // BLOCK), *s.shape[1:]), s.dtype) for s in shapes)
+    out = tuple(jnp.zeros((size * (s.shape[0] // block), *s.shape[1:]), s.dtype) for s in shapes)
     return jax.lax.fori_loop(0, blocks, body, out)
 
 
@@ -328,7 +336,7 @@ def shade_soa(
     `P`, `n` and `eye` (or None) are tuples (x, y, z) of (N,) arrays; `orthographic` a
     bool or (N,) bools.  The working precision is `dtype`, by default that of `P`'s
     components.  Everything else is as for `shade`.  More than `BLOCK` points are shaded
-    a block at a time.
+    a block at a time (`_blocked`).
     """
     dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
 
@@ -338,7 +346,7 @@ def shade_soa(
             P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing, xs[0].shape
         )
 
-    return _blocked(block, arrays, size)
+    return _blocked(block, arrays, size, PARALLEL_BLOCK if size >= PARALLEL_POINTS else BLOCK)
 
 
 def shade_basis_soa(

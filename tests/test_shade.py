@@ -177,6 +177,19 @@ def test_float32_agrees_with_float64():
     np.testing.assert_allclose(np.asarray(f32), f64, rtol=2e-4, atol=2e-5)
 
 
+@pytest.mark.parametrize("size", [invlight._shade.BLOCK + 3, invlight._shade.PARALLEL_POINTS + 5])
+def test_blocked_evaluation_covers_every_point(size):
+    # Past BLOCK points the kernel runs in blocks (larger ones from PARALLEL_POINTS on),
+    # the last overlapping the one before: every point, the last ones included, is shaded
+    # as the unblocked reference shades it.
+    rng = np.random.default_rng(4)
+    material, lights, model = random_scene(rng, 2, True, clamp=False)
+    P, n = random_points(rng, size)
+    got = np.asarray(shade(P, n, material, lights, model))
+    np.testing.assert_allclose(got, reference_shade(P, n, material, lights, model),
+                               rtol=1e-10, atol=1e-12)
+
+
 def test_any_number_of_lights():
     rng = np.random.default_rng(2)
     material, lights, model = random_scene(rng, 20, False, clamp=False)
