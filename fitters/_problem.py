@@ -23,9 +23,8 @@ from invlight import (
     prepare,
     shade_basis,
     shade_frames_soa,
-    shade_points,
 )
-from invlight.pytree import Record, field
+from invlight.pytree import Record, field, replace
 
 from ._params import jacobian_blocks, records
 
@@ -372,14 +371,8 @@ class Residuals(Record):
         never passes through the lighting terms).
         """
         n = len(self.params)
-        point_tangents, blocks = [], []
-        for b, channels in jacobian_blocks(self.params):
-            if channels[0] is None:  # the rest: forward mode through the lighting
-                points, tangents = _point_rows(self, values, problem, spot_smoothing, b)
-            else:  # the colours: from the basis images
-                points, tangents = _colour_rows(self, values, problem, spot_smoothing, b, channels)
-            point_tangents.append(tangents)
-            blocks.append((b, channels))
+        blocks = jacobian_blocks(self.params)
+        points, point_tangents = _point_rows(self, values, problem, spot_smoothing, blocks)
         # The pixels: per chunk, per channel; r and its derivative a, elementwise.
         preds = [blend(c, p) for c, p in zip(problem.frames.chunks, points)]
         join = lambda xs: xs[0] if len(xs) == 1 else jnp.concatenate(xs)  # noqa: E731
@@ -435,47 +428,59 @@ def _reaching(channels, c: int) -> list[int]:
     return [j for j, ch in enumerate(channels) if ch in (None, c)]
 
 
-def _colour_rows(res: Residuals, values, problem: Problem, spot_smoothing, block, channels):
-    """`_point_rows` for the colours `block`, from the basis images: per chunk, the point
-    colours and, per channel c, the tangents (n_c, M) of the block's members that reach
-    it.  The colours enter only through the basis' constant and colours (3 and T x 3
-    scalars, differentiated in forward mode); the factors are computed once."""
+def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks):
+    """(every chunk's point colours (three (M,) channels), and per Jacobian block (of
+    `jacobian_blocks`), per chunk, per channel c the tangents (n_c, M) of the block's
+    members that reach c), from one pass over the points (`shade_basis` with its
+    channels): the nonlinear values' tangents (shininess, attenuation, the spot) in
+    forward mode through the lighting, the colours' from the basis images.  The colours
+    enter only through the basis' constant and T x 3 colours, scalars, whose tangents come
+    from one point; the factors are those of the pass."""
     chunks = problem.frames.chunks
-    primal, tangent = _block_tangents(
-        res, values, block, lambda *r: [shade_basis(*r, c, spot_smoothing) for c in chunks]
-    )
     model = res.scene.light_model
-    points, tangents = [], []
-    for chunk, (constant, colours, factors), (dconstant, dcolours, _) in zip(
-        chunks, primal, tangent
-    ):
-        size = chunk.positions[0].shape[0]
-        point_channels, chunk_rows = [], []
-        for c in range(3):
-            channel = lambda k, c=c: basis_channel(k, colours[:, c], factors, model)  # noqa: E731
-            rows = jnp.array(_reaching(channels, c))
-            d = dconstant[rows, c][:, None]
-            for t, f in enumerate(factors):
-                d = d + f[None, :] * dcolours[rows, t, c][:, None]
-            if model.clamp:  # the channel's slope in its sum: GL's clamp (1/2 on the edge)
-                value, slope = jax.jvp(channel, (constant[c],), (jnp.ones_like(constant[c]),))
-                d = d * slope[None, :]
-            else:
-                value = channel(constant[c])
-            point_channels.append(jnp.broadcast_to(value, (size,)))
-            chunk_rows.append(jnp.broadcast_to(d, (len(rows), size)))
-        points.append(tuple(point_channels))
-        tangents.append(chunk_rows)
-    return points, tangents
+    shade = lambda *r: [shade_basis(*r, c, spot_smoothing, channels=True) for c in chunks]  # noqa: E731
+    rest = [b for b, channels in blocks if channels[0] is None]
+    if rest:
+        primal, tangent = _block_tangents(res, values, rest[0], shade)
+    else:
+        primal = shade(*records(res.scene, list(res.params), list(values)))
+    tangents = {id(b): [] for b, _ in blocks}
+    if rest:
+        for dbasis in tangent:
+            tangents[id(rest[0])].append(list(dbasis[3]))
+    for b, channels in blocks:
+        if channels[0] is None:
+            continue
+        _, (dconstant, dcolours, *_) = _block_tangents(
+            res, values, b, lambda *r: shade_basis(*r, _one_point(chunks[0]), spot_smoothing)
+        )
+        for chunk, (constant, colours, factors, _) in zip(chunks, primal):
+            size = chunk.positions[0].shape[0]
+            rows = []
+            for c in range(3):
+                reach = jnp.array(_reaching(channels, c))
+                d = dconstant[reach, c][:, None]
+                for t, f in enumerate(factors):
+                    d = d + f[None, :] * dcolours[reach, t, c][:, None]
+                if model.clamp:  # the channel's slope in its sum: GL's clamp (1/2 on the edge)
+                    channel = lambda k, c=c: basis_channel(k, colours[:, c], factors, model)  # noqa: E731
+                    _, slope = jax.jvp(channel, (constant[c],), (jnp.ones_like(constant[c]),))
+                    d = d * slope[None, :]
+                rows.append(jnp.broadcast_to(d, (len(reach), size)))
+            tangents[id(b)].append(rows)
+    return [p[3] for p in primal], [tangents[id(b)] for b, _ in blocks]
 
 
-def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, block):
-    """(every chunk's point colours, and their tangents for the values `block`: per chunk
-    three (len(block), M) channels), in forward mode with the other values constant."""
-    chunks = problem.frames.chunks
-    return _block_tangents(
-        res, values, block, lambda *r: [shade_points(*r, c, spot_smoothing) for c in chunks]
-    )
+def _one_point(chunk: Chunk) -> Chunk:
+    """The chunk's first point alone (the basis' constant and colours do not depend on
+    the points)."""
+    first = lambda v: None if v is None else tuple(x[:1] for x in v)  # noqa: E731
+    ortho = chunk.orthographic
+    ortho = ortho[:1] if np.ndim(ortho) else ortho  # (per point, or one for all)
+    return replace(
+        chunk, positions=first(chunk.positions), normals=first(chunk.normals),
+        eye=first(chunk.eye), orthographic=ortho, corners=None, weights=None,
+    )  # fmt: skip
 
 
 def _block_tangents(res: Residuals, values, block, shade):

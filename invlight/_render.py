@@ -241,13 +241,18 @@ def shade_points(material, lights, light_model, chunk: Chunk, spot_smoothing=Non
     return _on_chunk(shade_soa, material, lights, light_model, chunk, spot_smoothing)
 
 
-def shade_basis(material, lights, light_model, chunk: Chunk, spot_smoothing=None):
+def shade_basis(
+    material, lights, light_model, chunk: Chunk, spot_smoothing=None, *, channels=False
+):
     """`shade_points` split into what the colours multiply, (constant (3,), colours
-    (T, 3), T factors (M,)): see `shade_basis_soa`."""
-    return _on_chunk(shade_basis_soa, material, lights, light_model, chunk, spot_smoothing)
+    (T, 3), T factors (M,)), and with `channels` the points' colours too, from the same
+    pass: see `shade_basis_soa`."""
+    return _on_chunk(
+        shade_basis_soa, material, lights, light_model, chunk, spot_smoothing, channels=channels
+    )
 
 
-def _on_chunk(kernel, material, lights, light_model, chunk: Chunk, spot_smoothing):
+def _on_chunk(kernel, material, lights, light_model, chunk: Chunk, spot_smoothing, **options):
     moved = lights if chunk.frame == _IDENTITY else [light_to_eye(li, chunk.frame) for li in lights]
     return kernel(
         chunk.positions,
@@ -258,6 +263,7 @@ def _on_chunk(kernel, material, lights, light_model, chunk: Chunk, spot_smoothin
         orthographic=chunk.orthographic,
         spot_smoothing=spot_smoothing,
         eye=chunk.eye,
+        **options,
     )
 
 

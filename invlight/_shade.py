@@ -360,6 +360,7 @@ def shade_basis_soa(
     spot_smoothing=None,
     eye=None,
     dtype=None,
+    channels: bool = False,
 ):
     """The colour `shade_soa` gives, split into what the colours multiply:
     (constant (3,), colours (T, 3), factors: T arrays (N,)) with each channel k
@@ -370,7 +371,8 @@ def shade_basis_soa(
     `colours` are products of a material and a light colour, `constant` the emission and
     the ambient terms no factor scales; neither depends on the points, and the colours
     enter nowhere else: the basis images of the colours' Jacobian, from one pass.
-    Arguments as for `shade_soa`."""
+    `channels`: also the colour itself, as `shade_soa` gives it (r, g, b), from the same
+    pass: (constant, colours, factors, channels).  Arguments as for `shade_soa`."""
     dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
 
     def terms(*xs):
@@ -382,11 +384,15 @@ def shade_basis_soa(
     colours = jnp.reshape(jnp.asarray([col for _, col in scaled], dtype), (-1, 3))
 
     def block(*xs):
-        _, scaled = terms(*xs)
-        return tuple(jnp.broadcast_to(f, xs[0].shape) for f, _ in scaled)
+        constant, scaled = terms(*xs)
+        factors = tuple(jnp.broadcast_to(f, xs[0].shape) for f, _ in scaled)
+        if not channels:
+            return factors
+        return factors + _channels(constant, scaled, light_model, xs[0].shape)
 
-    factors = tuple(_blocked(block, arrays, size)) if scaled else ()
-    return jnp.broadcast_to(jnp.asarray(constant, dtype), (3,)), colours, factors
+    out = tuple(_blocked(block, arrays, size)) if scaled or channels else ()
+    basis = (jnp.broadcast_to(jnp.asarray(constant, dtype), (3,)), colours, out[: len(scaled)])
+    return (*basis, out[len(scaled) :]) if channels else basis
 
 
 def _shade_points(
@@ -397,12 +403,15 @@ def _shade_points(
     constant, scaled = _terms(
         P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing
     )
+    return _channels(constant, scaled, light_model, shape)
+
+
+def _channels(constant, scaled, light_model: LightModel, shape):
+    """The channels (r, g, b), each of `shape`, of `_terms`' (constant, scaled)."""
+    colours, factors = [col for _, col in scaled], [f for f, _ in scaled]
     return tuple(
         jnp.broadcast_to(
-            basis_channel(
-                constant[k], [col[k] for _, col in scaled], [f for f, _ in scaled], light_model
-            ),
-            shape,
+            basis_channel(constant[k], [col[k] for col in colours], factors, light_model), shape
         )
         for k in range(3)
     )
