@@ -1,6 +1,7 @@
 """Test configuration: float64 on, strict promotion, as the JAX libraries we imitate do."""
 
 import os
+import signal
 import tempfile
 
 import pytest
@@ -8,6 +9,11 @@ import pytest
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 # The CLI's compilation cache (in subprocesses too): a folder of the test run's own.
 os.environ.setdefault("INVLIGHT_CACHE_DIR", tempfile.mkdtemp(prefix="invlight-test-xla-"))
+# The Ctrl-C tests send SIGINT to `invlight` processes.  A shell ignores SIGINT in what it
+# starts in the background, and an ignored signal stays ignored across exec: a test run
+# started so would hand its subprocesses a SIGINT they cannot receive.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 import jax  # noqa: E402
 

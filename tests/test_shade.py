@@ -181,13 +181,21 @@ def test_float32_agrees_with_float64():
 def test_blocked_evaluation_covers_every_point(size):
     # Past BLOCK points the kernel runs in blocks (larger ones from PARALLEL_POINTS on),
     # the last overlapping the one before: every point, the last ones included, is shaded
-    # as the unblocked reference shades it.
+    # as the unblocked kernel shades it (slices shorter than BLOCK), and the points at the
+    # blocks' edges and the tail as the reference does (per point in Python: a sample).
     rng = np.random.default_rng(4)
     material, lights, model = random_scene(rng, 2, True, clamp=False)
     P, n = random_points(rng, size)
-    got = np.asarray(shade(P, n, material, lights, model))
-    np.testing.assert_allclose(got, reference_shade(P, n, material, lights, model),
-                               rtol=1e-10, atol=1e-12)
+    shade_jit = jax.jit(lambda P, n: shade(P, n, material, lights, model))
+    got = np.asarray(shade_jit(P, n))
+    piece = invlight._shade.BLOCK - 1
+    unblocked = [shade_jit(P[i : i + piece], n[i : i + piece]) for i in range(0, size, piece)]
+    np.testing.assert_allclose(got, np.concatenate(unblocked), rtol=1e-12, atol=1e-14)
+    block = invlight._shade.PARALLEL_BLOCK if size >= invlight._shade.PARALLEL_POINTS else piece + 1
+    edges = {i for k in range(size // block + 1) for i in range(k * block - 2, k * block + 2)}
+    sample = sorted(i for i in edges | set(range(size - 8, size)) if 0 <= i < size)
+    np.testing.assert_allclose(got[sample], reference_shade(P[sample], n[sample], material, lights,
+                                                            model), rtol=1e-10, atol=1e-12)
 
 
 def test_any_number_of_lights():
