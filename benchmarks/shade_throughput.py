@@ -28,6 +28,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from bench.runs import processor
 
 import invlight
 from invlight import shade_soa
@@ -245,6 +246,7 @@ def main():
     light_counts = (1, 8) if args.quick else (1, 4, 8)
 
     machine = dict(
+        processor=processor(),
         cpu_count=os.cpu_count(),
         devices=[str(d) for d in jax.devices()],
         jax=jax.__version__,
@@ -252,7 +254,8 @@ def main():
         load_average=os.getloadavg(),
     )
     print(
-        f"machine: os.cpu_count()={machine['cpu_count']}, jax.devices()={machine['devices']}, "
+        f"machine: {machine['processor']}, os.cpu_count()={machine['cpu_count']}, "
+        f"jax.devices()={machine['devices']}, "
         f"jax {machine['jax']}, {machine['platform']}, "
         f"load average {' '.join(f'{x:.2f}' for x in machine['load_average'])}"
     )

@@ -245,7 +245,8 @@ def markdown(record: dict) -> str:
     lines = [
         "# invlight bench" + (" (quick)" if record.get("quick") else ""),
         "",
-        f"Machine: {m['usable_cores']} usable cores (os.cpu_count() {m['cpu_count']}), "
+        f"Machine: {m.get('processor', 'processor not recorded')}, "
+        f"{m['usable_cores']} usable cores (os.cpu_count() {m['cpu_count']}), "
         f"load average at start {_loads(m['load_average'])}, at end "
         f"{_loads(record.get('load_average_end'))}; {m['memory_total_gb']} GB; "
         f"jax {m['jax']}, optimistix {m['optimistix']}, scipy {m['scipy']}; {m['platform']}; "

@@ -18,6 +18,7 @@ import threading
 import time
 import traceback
 
+import cpuinfo
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -195,6 +196,15 @@ def blas_threads(n: int):
     return threadpoolctl.threadpool_limits(limits=n, user_api="blas")
 
 
+def processor() -> str:
+    """The processor's name and its widest vector instructions: XLA:CPU compiles for the
+    host's, and the kernel's throughput differs by several times between machines."""
+    info = cpuinfo.get_cpu_info()
+    flags = set(info.get("flags", ()))
+    vector = next((f for f in ("avx512f", "avx2", "avx", "asimd", "neon") if f in flags), "none")
+    return f"{info.get('brand_raw') or info.get('arch', '?')} ({vector})"
+
+
 def machine() -> dict:
     def version(name):
         try:
@@ -205,6 +215,7 @@ def machine() -> dict:
     mem = psutil.virtual_memory()
     blas = [i for i in threadpoolctl.threadpool_info() if i.get("user_api") == "blas"]
     return dict(
+        processor=processor(),
         cpu_count=os.cpu_count(),
         usable_cores=len(psutil.Process().cpu_affinity() or []) or os.cpu_count(),
         load_average=list(os.getloadavg()),
