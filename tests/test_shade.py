@@ -297,7 +297,8 @@ def _extreme_setup(case, dtype):
 @pytest.mark.parametrize("local_viewer", [False, True])
 def test_values_and_jacobians_finite_at_the_extremes(dtype, local_viewer):
     # Every case traced through the general path at once: the records of all cases are
-    # stacked and vmapped, so that each Jacobian mode compiles once.
+    # stacked and vmapped, and jitted, so that each Jacobian mode compiles once (op by op,
+    # eagerly, the three cost 30 s).
     cases = sorted(EXTREMES)
     setups = [_extreme_setup(case, dtype) for case in cases]
     P, n = setups[0][0], setups[0][1]
@@ -314,11 +315,13 @@ def test_values_and_jacobians_finite_at_the_extremes(dtype, local_viewer):
         leaves = [np.asarray(x).reshape(len(cases), -1) for x in jax.tree_util.tree_leaves(tree)]
         return np.all(np.isfinite(np.concatenate(leaves, axis=1)), axis=1)
 
-    values = jax.vmap(f, in_axes=(0, 0, None))(materials, lights, model)
+    values = jax.jit(jax.vmap(f, in_axes=(0, 0, None)))(materials, lights, model)
     bad = [c for c, ok in zip(cases, finite(values)) if not ok]
     assert not bad, f"non-finite values: {bad}"
     for jac in (jax.jacfwd, jax.jacrev):
-        J = jax.vmap(jac(f, argnums=(0, 1, 2)), in_axes=(0, 0, None))(materials, lights, model)
+        J = jax.jit(jax.vmap(jac(f, argnums=(0, 1, 2)), in_axes=(0, 0, None)))(
+            materials, lights, model
+        )
         bad = [c for c, ok in zip(cases, finite(J)) if not ok]
         assert not bad, f"non-finite {jac.__name__}: {bad}"
     # The concrete, specialised path of each case gives the values of the traced one.
