@@ -439,17 +439,15 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
     chunks = problem.frames.chunks
     model = res.scene.light_model
     shade = lambda *r: [shade_basis(*r, c, spot_smoothing, channels=True) for c in chunks]  # noqa: E731
-    rest = [b for b, channels in blocks if channels[0] is None]
-    if rest:
-        primal, tangent = _block_tangents(res, values, rest[0], shade)
-    else:
-        primal = shade(*records(res.scene, list(res.params), list(values)))
     tangents = {id(b): [] for b, _ in blocks}
-    if rest:
-        for dbasis in tangent:
-            tangents[id(rest[0])].append(list(dbasis[3]))
+    rest = next((b for b, channels in blocks if channels[0] is None), None)
+    if rest is None:
+        primal = shade(*records(res.scene, list(res.params), list(values)))
+    else:
+        primal, tangent = _block_tangents(res, values, rest, shade)
+        tangents[id(rest)] = [list(dbasis[3]) for dbasis in tangent]
     for b, channels in blocks:
-        if channels[0] is None:
+        if b is rest:
             continue
         _, (dconstant, dcolours, *_) = _block_tangents(
             res, values, b, lambda *r: shade_basis(*r, _one_point(chunks[0]), spot_smoothing)

@@ -49,8 +49,8 @@ def test_products_equal_the_jacobians(preset, shading, clipped, subsample, loss)
     with jax.enable_x64(True):
         residuals, values, problem = _case(preset, shading, clipped, subsample, loss)
         G, g, r = jax.jit(residuals.gauss_newton)(values, problem)
-        J = jax.jacfwd(residuals)(values, problem)
-        r0 = residuals(values, problem)
+        J = jax.jit(jax.jacfwd(residuals))(values, problem)  # (op by op: ~10 s a case)
+        r0 = jax.jit(residuals)(values, problem)
     if clipped:
         # Censored pixels both passed (r = 0: derivative 0, or 1/2 at a tie) and not.
         cens = np.asarray(problem.censored)
