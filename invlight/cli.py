@@ -247,7 +247,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--out", type=Path, required=True, help="folder: results.json, results.md, tradeoff.png"
     )
-    b.add_argument("--quick", action="store_true", help="the quick run (about 3 minutes)")
+    b.add_argument("--quick", action="store_true", help="the quick run (3-5 minutes)")
     return p
 
 

@@ -78,10 +78,14 @@ def plan(kind: str, cases: Cases, out=None) -> tuple[list[Job], dict]:
     # The comparison, one free set: the default fit (lm, float64, no other option) and
     # float32, both scipy peers, the whole-process rows (vertex shading: the default fit's
     # step cost in that mode too), every other solver, Adam, coarse to fine.
-    add(inv, fixed)
+    # The headline's rows (the default fit, the fastest preset, both scipy peers) are
+    # medians of more runs: in quick mode the run budget left the default fit two, and
+    # one slow run moved its ratio by a quarter.
+    head = dict(repeats=5, budget_s=6.0) if quick else {}
+    add(inv, fixed, **head)
     add(inv, fixed, dtype="float32")
-    add(sci, fixed, jac="2-point")
-    add(sci, fixed, jac="jax")
+    add(sci, fixed, jac="2-point", **head)
+    add(sci, fixed, jac="jax", **head)
     if out is not None:
         views, size = PROCESS["quick" if quick else "full"]
         add(process.process_rows, out / "process", views, size, emits=True)
@@ -94,7 +98,7 @@ def plan(kind: str, cases: Cases, out=None) -> tuple[list[Job], dict]:
     # The presets of `invlight fit --quality`, "fast" (likely the fastest to the target)
     # first; those at full resolution reuse compiled steps of the rows above.
     for name, q in fitters.QUALITIES.items():
-        add(inv, fixed, quality=name, sweep="quality", **q)
+        add(inv, fixed, quality=name, sweep="quality", **(head if name == "fast" else {}), **q)
     for tol in (1e-4, 1e-6) if quick else TOLERANCES:
         add(sci, fixed, jac="2-point", tol=tol, sweep="tolerance", optional=quick)
         add(sci, fixed, jac="jax", tol=tol, sweep="tolerance", optional=quick)
