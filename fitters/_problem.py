@@ -439,34 +439,36 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
     chunks = problem.frames.chunks
     model = res.scene.light_model
     shade = lambda *r: [shade_basis(*r, c, spot_smoothing, channels=True) for c in chunks]  # noqa: E731
-    tangents = {id(b): [] for b, _ in blocks}
     rest = next((b for b, channels in blocks if channels[0] is None), None)
     if rest is None:
         primal = shade(*records(res.scene, list(res.params), list(values)))
     else:
         primal, tangent = _block_tangents(res, values, rest, shade)
-        tangents[id(rest)] = [list(dbasis[3]) for dbasis in tangent]
+    tangents = []
     for b, channels in blocks:
         if b is rest:
+            tangents.append([list(dbasis[3]) for dbasis in tangent])
             continue
         _, (dconstant, dcolours, *_) = _block_tangents(
             res, values, b, lambda *r: shade_basis(*r, _one_point(chunks[0]), spot_smoothing)
         )
+        reach = [jnp.array(_reaching(channels, c)) for c in range(3)]
+        block_rows = []
         for chunk, (constant, colours, factors, _) in zip(chunks, primal):
             size = chunk.positions[0].shape[0]
             rows = []
             for c in range(3):
-                reach = jnp.array(_reaching(channels, c))
-                d = dconstant[reach, c][:, None]
+                d = dconstant[reach[c], c][:, None]
                 for t, f in enumerate(factors):
-                    d = d + f[None, :] * dcolours[reach, t, c][:, None]
+                    d = d + f[None, :] * dcolours[reach[c], t, c][:, None]
                 if model.clamp:  # the channel's slope in its sum: GL's clamp (1/2 on the edge)
                     channel = lambda k, c=c: basis_channel(k, colours[:, c], factors, model)  # noqa: E731
                     _, slope = jax.jvp(channel, (constant[c],), (jnp.ones_like(constant[c]),))
                     d = d * slope[None, :]
-                rows.append(jnp.broadcast_to(d, (len(reach), size)))
-            tangents[id(b)].append(rows)
-    return [p[3] for p in primal], [tangents[id(b)] for b, _ in blocks]
+                rows.append(jnp.broadcast_to(d, (len(reach[c]), size)))
+            block_rows.append(rows)
+        tangents.append(block_rows)
+    return [p[3] for p in primal], tangents
 
 
 def _one_point(chunk: Chunk) -> Chunk:

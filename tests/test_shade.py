@@ -191,7 +191,8 @@ def test_blocked_evaluation_covers_every_point(size):
     piece = invlight._shade.BLOCK - 1
     unblocked = [shade_jit(P[i : i + piece], n[i : i + piece]) for i in range(0, size, piece)]
     np.testing.assert_allclose(got, np.concatenate(unblocked), rtol=1e-12, atol=1e-14)
-    block = invlight._shade.PARALLEL_BLOCK if size >= invlight._shade.PARALLEL_POINTS else piece + 1
+    large = size >= invlight._shade.PARALLEL_POINTS
+    block = invlight._shade.PARALLEL_BLOCK if large else invlight._shade.BLOCK
     edges = {i for k in range(size // block + 1) for i in range(k * block - 2, k * block + 2)}
     sample = sorted(i for i in edges | set(range(size - 8, size)) if 0 <= i < size)
     np.testing.assert_allclose(got[sample], reference_shade(P[sample], n[sample], material, lights,
