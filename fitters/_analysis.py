@@ -133,7 +133,7 @@ def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
     return fit + 2 * n, fit + n * math.log(m)
 
 
-@program
+@program(remember=4)
 def value_gram(residuals, values, problem, smoothing):
     """(JᵀJ, Jᵀr, r's three channels) of `residuals` (a Residuals) at `values`, with the
     spot's edge smoothed by `smoothing` (degrees; 0 is GL's exact edge):

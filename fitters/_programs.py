@@ -54,19 +54,39 @@ class Program:
     """`fn(residuals, *args)` compiled per structure: `residuals` static, described by its
     `key()` (a `Residuals`, or a solver: `LeastSquares`), `args` pytrees whose arrays are
     the program's inputs; it returns a pytree of plain containers (tuples, lists) of
-    arrays.  Calls with the structure of an earlier call run its compiled program."""
+    arrays.  Calls with the structure of an earlier call run its compiled program.
 
-    def __init__(self, fn):
+    `remember`: how many of the latest results to keep, each returned again for a call
+    with the same program and the same inputs (device arrays: the same objects; NumPy
+    arrays and scalars: equal values, dtypes and shapes).  A fit evaluates its products
+    twice at several points (the start's colours and the first step; the last step and the
+    analysis): the program is a pure function, so the kept result is the one it would
+    compute."""
+
+    def __init__(self, fn, remember: int = 0):
         self.fn = fn
         self.name = fn.__name__
+        self.remember = remember
         self._compiled: OrderedDict = OrderedDict()  # key -> _Entry, the 64 newest
         self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, entry), 8
+        self._results: list = []  # (entry, leaves, result), the `remember` newest last
         self._lock = threading.Lock()  # (fits in threads of one process share the memos)
         functools.update_wrapper(self, fn)
 
     def __call__(self, residuals, *args):
         leaves, compiled = self.compiled(residuals, *args)
-        return compiled(*leaves)
+        if not self.remember:
+            return compiled(*leaves)
+        with self._lock:
+            found = next(
+                (r for c, x, r in self._results if c is compiled and _same(x, leaves)), None
+            )
+        if found is not None:
+            return found
+        result = compiled(*leaves)
+        with self._lock:
+            self._results = [*self._results, (compiled, leaves, result)][-self.remember :]
+        return result
 
     def compiled(self, residuals, *args):
         """(the arrays of `args`, the program that takes them), built on first use.
@@ -307,9 +327,27 @@ def _put(cache: OrderedDict, key, value, size: int = 64) -> None:
         cache.popitem(last=False)
 
 
-def program(fn):
-    """The decorator: `fn` as a `Program`."""
-    return Program(fn)
+def program(fn=None, *, remember: int = 0):
+    """The decorator: `fn` as a `Program` (`@program`, or `@program(remember=k)`)."""
+    if fn is None:
+        return functools.partial(Program, remember=remember)
+    return Program(fn, remember)
+
+
+def _same(a: list, b: list) -> bool:
+    """Whether two calls' input arrays are the same: device arrays the same objects, host
+    arrays (NumPy's, which callers build anew per call) equal in dtype, shape and value."""
+    return len(a) == len(b) and all(
+        x is y
+        or (
+            isinstance(x, np.ndarray)
+            and isinstance(y, np.ndarray)
+            and x.dtype == y.dtype
+            and x.shape == y.shape
+            and np.array_equal(x, y)
+        )
+        for x, y in zip(a, b)
+    )
 
 
 def _keep(path: Path, data: bytes) -> None:

@@ -35,7 +35,8 @@ class Start:
 def start(scene, params, residuals, problem) -> Start:
     """The start of a fit of `params` (`residuals` = Residuals(scene, params)) on
     `problem` (float64: the first pixel level)."""
-    u = np.array([p.to_unconstrained(p.get(scene)) for p in params])
+    scene_values = np.array([p.get(scene) for p in params])
+    u = np.array([p.to_unconstrained(x) for p, x in zip(params, scene_values)])
     v = values_of(params, u)
     G, g, _ = value_gram(residuals, v, problem, np.asarray(SPOT_SCHEDULE[0]))
     G, g = np.asarray(G), np.asarray(g)
@@ -45,17 +46,26 @@ def start(scene, params, residuals, problem) -> Start:
     active = tuple(i for i in range(len(params)) if i not in held)
     colours = [i for i in active if params[i].field in COLOUR_FIELDS]
     if colours:
+        # The values the solve sees at u (`Space.values_at`: the held ones at the scene's),
+        # so that its first step finds the products of the better one already computed.
+        def at(u):
+            out = values_of(params, u)
+            out[list(held)] = scene_values[list(held)]
+            return out
+
         # Kept only where it lowers the cost: clamping and censoring make the model only
         # piecewise linear in the colours.
+        u_try = np.array(u)
         v_try = best_colours(G, g, v, colours, params)
+        u_try[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
 
         # The costs on GL's exact edge, from the products (not a program of their own:
         # compiling one cost more than the two evaluations).
         def rss(v):
             return sum_of_squares(value_gram(residuals, v, problem, np.asarray(0.0))[2])
 
-        if rss(v_try) < rss(v):
-            u[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
+        if rss(at(u_try)) < rss(at(u)):
+            u = u_try
     # (The colours' columns do not depend on the colours; the others' scales are still
     # close enough to condition the solve.)
     norms = column_norms(_in_u(G, params, u))[list(active)]

@@ -81,6 +81,33 @@ def test_prepared_programs_compile_aside_and_take_numpy_inputs(cache):
     assert got == [26.0 + 2 * 5 * k for k in range(8)] and len(traces) == 1
 
 
+def test_remembered_results_only_for_the_same_inputs(cache_off):
+    # A kept result is returned itself: the same object; a computed one is new.
+    traces, fn = _counting()
+    program = Program(fn, remember=2)
+    static, device = Static(2.0), jnp.asarray(3.0)
+
+    def call(x, a, b=device):
+        return program(static, x, (a, b))
+
+    first = call(np.arange(5.0), np.asarray(2.0))
+    # Host inputs built anew with equal values, the same device array: the kept result.
+    assert call(np.arange(5.0), np.asarray(2.0)) is first
+    # Another value, dtype, or device array (equal values, another object): computed.
+    assert float(call(np.arange(5.0) + 1, np.asarray(2.0))) == 36.0
+    other = call(np.arange(5.0), np.asarray(2.0), jnp.asarray(3.0))
+    assert other is not first and float(other) == 26.0
+    x32, a32 = np.arange(5.0, dtype=np.float32), np.asarray(2.0, np.float32)
+    assert float(call(x32, a32, device.astype(jnp.float32))) == 26.0
+    # Only the `remember` newest are kept; a program without `remember` keeps none.
+    again = call(np.arange(5.0), np.asarray(2.0))
+    assert again is not first and float(again) == 26.0
+    plain = Program(fn)
+    assert plain(static, np.arange(5.0), (2.0, device)) is not plain(
+        static, np.arange(5.0), (2.0, device)
+    )
+
+
 def test_an_unreadable_program_is_traced_anew(cache, capfd):
     traces, fn = _counting()
     x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
