@@ -11,6 +11,7 @@ import invlight
 from fitters._problem import clips_at_one
 from fitters._quality import (
     ABSOLUTE_FLOOR,
+    _quantiles,
     assess,
     assess_fit,
     image_metrics,
@@ -253,3 +254,11 @@ def test_huber_recovers_the_truth_from_the_good_views_of_a_black_view_set():
     a = _assess_fit(s.scene, images, result)
     assert a.fit_quality["outlier_views"] == [3]
     assert "views[3]" in a.fit_quality["reason"] and "--drop-views 3" in a.fit_quality["reason"]
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 16, 1001])
+def test_quantiles_are_numpys(n):
+    rng = np.random.default_rng(n)
+    q = [0.0, 0.5, 0.5, 0.9, 0.95, 0.99, 1.0]
+    for x in (rng.standard_normal(n) ** 2, rng.integers(0, 3, n).astype(float)):  # ties too
+        np.testing.assert_allclose(_quantiles(x, q), np.quantile(x, q), rtol=1e-15, atol=0)
