@@ -256,9 +256,7 @@ def run_stage(
             if cost < best_cost:
                 values = values_of(space.sub, at)
                 if best_values is not None:
-                    change = np.abs(values - best_values)
-                    tol = SETTLED * settings.rtol * np.maximum(np.abs(best_values), 1e-3)
-                    settled = bool(np.all(change <= tol))
+                    settled = _settled(best_values, values, SETTLED * settings.rtol)
                 best_cost, best_u, best_values = cost, at, values
             report(stage.name, before + len(costs), cost, size)
             if done:
@@ -276,6 +274,13 @@ def run_stage(
         at, status = best_u, Status.interrupted
     seconds = time.perf_counter() - t0
     return Solution(at, status, tuple(costs), tuple(times), seconds, None)
+
+
+def _settled(before, after, rtol: float) -> bool:
+    """Whether a move from values `before` to `after` changes none by more than rtol of
+    itself (of 1e-3 for values near 0)."""
+    tol = rtol * np.maximum(np.abs(before), 1e-3)
+    return bool(np.all(np.abs(after - before) <= tol))
 
 
 def _moved(u, moving, d, z) -> np.ndarray:
@@ -355,7 +360,8 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
     y_eval = z = np.zeros(len(moving))
     for _ in range(limit):
         t0 = time.perf_counter()
-        at = _moved(u, moving, d, np.asarray(y_eval, np.float64))
+        trial = np.asarray(y_eval, np.float64)
+        at = _moved(u, moving, d, trial)
         values = np.asarray(space.values_at(at), dtype)
         G, g, r = value_gram(space.residuals, values, problem, smoothing)
         # To z: v = v(u), u = u0 + d z, so J_z = J_v diag(dv/du d) over the moving scalars.
@@ -370,11 +376,19 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         )
         fresh = np.asarray(False)
         cost = float(cost)  # (waits for the step)
-        seconds = time.perf_counter() - t0
         z_new = np.asarray(y, np.float64)
+        done, ok = bool(done), bool(ok)
+        if not done and np.array_equal(z_new, trial):
+            # The trial point is accepted; where the Gauss-Newton step from it would move
+            # no value beyond the settled test's tolerance, it is the solution: the step
+            # that would only confirm it is not taken.
+            step = np.linalg.lstsq(hessian, -grad, rcond=None)[0]
+            past = _moved(u, moving, d, trial + step)
+            done = ok = _settled(space.values_at(at), space.values_at(past), settings.rtol)
+        seconds = time.perf_counter() - t0
         size = float(np.max(np.abs(z_new - z))) if len(z) else 0.0
         z = z_new
-        yield z, cost, size, bool(done), bool(ok), seconds
+        yield z, cost, size, done, ok, seconds
 
 
 # --- the minimisers (BFGS, Adam): optimistix steps of the cost in z -----------------------
