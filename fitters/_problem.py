@@ -443,14 +443,16 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
     if rest is None:
         primal = shade(*records(res.scene, list(res.params), list(values)))
     else:
-        primal, tangent = _block_tangents(res, values, rest, shade)
+        primal, tangent = zip(
+            *(_rest_tangents(res, values, rest, c, spot_smoothing) for c in chunks)
+        )
     tangents = []
     for b, channels in blocks:
         if b is rest:
-            tangents.append([list(dbasis[3]) for dbasis in tangent])
+            tangents.append([list(t) for t in tangent])
             continue
         _, (dconstant, dcolours, *_) = _block_tangents(
-            res, values, b, lambda *r: shade_basis(*r, _one_point(chunks[0]), spot_smoothing)
+            res, values, b, lambda *r: shade_basis(*r, _slice(chunks[0], 0, 1), spot_smoothing)
         )
         reach = [jnp.array(_reaching(channels, c)) for c in range(3)]
         block_rows = []
@@ -471,15 +473,55 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
     return [p[3] for p in primal], tangents
 
 
-def _one_point(chunk: Chunk) -> Chunk:
-    """The chunk's first point alone (the basis' constant and colours do not depend on
-    the points)."""
-    first = lambda v: None if v is None else tuple(x[:1] for x in v)  # noqa: E731
+POINT_BLOCK = 2048  # points per block of the nonlinear tangents (in cache: invlight's BLOCK)
+
+
+def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
+    """(shade_basis(..., channels=True) of the chunk at `values`, and per channel the
+    tangents (q, M) of the values `rest`), a block of points at a time: the loop carries
+    plain arrays, each block differentiated inside it (not a loop differentiated, which
+    JAX traces twice to find which of its carries have tangents)."""
+    size = chunk.positions[0].shape[0]
+    block = min(size, POINT_BLOCK)
+
+    def one(sub):
+        shade = lambda *r: shade_basis(*r, sub, spot_smoothing, channels=True)  # noqa: E731
+        (_, _, factors, channels), (_, _, _, dchannels) = _block_tangents(res, values, rest, shade)
+        return list(factors) + list(channels) + list(dchannels)
+
+    constant, colours, *_ = shade_basis(
+        *records(res.scene, list(res.params), list(values)), _slice(chunk, 0, 1), spot_smoothing
+    )
+    T = colours.shape[0]
+    if size <= block:
+        out = one(chunk)
+    else:
+
+        def body(i, out):
+            at = jnp.minimum(i * block, size - block)
+            got = one(_slice(chunk, at, block))
+            return [
+                jax.lax.dynamic_update_slice_in_dim(o, g, at, o.ndim - 1) for o, g in zip(out, got)
+            ]
+
+        q, dtype = len(rest), values.dtype
+        zero = [jnp.zeros(size, dtype) for _ in range(T + 3)] + [
+            jnp.zeros((q, size), dtype) for _ in range(3)
+        ]
+        out = jax.lax.fori_loop(0, -(-size // block), body, zero)
+    return (constant, colours, tuple(out[:T]), tuple(out[T : T + 3])), out[T + 3 :]
+
+
+def _slice(chunk: Chunk, at, size: int) -> Chunk:
+    """The chunk's points at.. at + size alone (`at` may be traced); the basis' constant
+    and colours, which do not depend on the points, come from `_slice(chunk, 0, 1)`."""
+    cut = lambda x: jax.lax.dynamic_slice_in_dim(x, at, size)  # noqa: E731
+    part = lambda v: None if v is None else tuple(cut(x) for x in v)  # noqa: E731
     ortho = chunk.orthographic
-    ortho = ortho[:1] if np.ndim(ortho) else ortho  # (per point, or one for all)
     return replace(
-        chunk, positions=first(chunk.positions), normals=first(chunk.normals),
-        eye=first(chunk.eye), orthographic=ortho, corners=None, weights=None,
+        chunk, positions=part(chunk.positions), normals=part(chunk.normals),
+        eye=part(chunk.eye), orthographic=cut(ortho) if np.ndim(ortho) else ortho,
+        corners=None, weights=None,
     )  # fmt: skip
 
 

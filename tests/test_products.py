@@ -62,3 +62,20 @@ def test_products_equal_the_jacobians(preset, shading, clipped, subsample, loss)
     np.testing.assert_allclose(fitters.flat_residuals(r), r0, rtol=0, atol=1e-13)
     np.testing.assert_allclose(G, J.T @ J, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(g, J.T @ r0, rtol=0, atol=1e-12 * np.sqrt(scale) * np.abs(r0).max())
+
+
+@pytest.mark.parametrize("shading", ["fragment", "vertex"])
+def test_products_blocked_equal_unblocked(shading, monkeypatch):
+    # The nonlinear tangents a block of points at a time (`_rest_tangents`), blocks that
+    # do not divide the points (the last one overlaps the one before), against one block.
+    import fitters._problem as products
+
+    with jax.enable_x64(True):
+        residuals, values, problem = _case("spot_sphere", shading)
+        points = problem.frames.chunks[0].positions[0].shape[0]
+        whole = jax.jit(residuals.gauss_newton)(values, problem)
+        monkeypatch.setattr(products, "POINT_BLOCK", 97)
+        assert points > 3 * 97 and points % 97
+        blocked = jax.jit(residuals.gauss_newton)(values, problem)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(blocked)):
+        np.testing.assert_allclose(b, a, rtol=1e-13, atol=1e-13 * np.abs(a).max())
