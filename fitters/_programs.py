@@ -69,7 +69,7 @@ class Program:
         self.remember = remember
         self._compiled: OrderedDict = OrderedDict()  # key -> _Entry, the 64 newest
         self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, entry), 8
-        self._results: list = []  # (entry, leaves, result), the `remember` newest last
+        self._results: list = []  # (compiled, leaves, result), the `remember` newest last
         self._lock = threading.Lock()  # (fits in threads of one process share the memos)
         functools.update_wrapper(self, fn)
 

@@ -380,8 +380,8 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         done, ok = bool(done), bool(ok)
         if not done and np.array_equal(z_new, trial):
             # The trial point is accepted; where the Gauss-Newton step from it would move
-            # no value beyond the settled test's tolerance, it is the solution: the step
-            # that would only confirm it is not taken.
+            # no value by more than rtol of itself, it is the solution: the step that
+            # would only confirm it is not taken.
             step = np.linalg.lstsq(hessian, -grad, rcond=None)[0]
             past = _moved(u, moving, d, trial + step)
             done = ok = _settled(space.values_at(at), space.values_at(past), settings.rtol)
