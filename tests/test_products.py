@@ -64,7 +64,8 @@ def test_products_equal_the_jacobians(preset, shading, clipped, subsample, loss)
     np.testing.assert_allclose(g, J.T @ r0, rtol=0, atol=1e-12 * np.sqrt(scale) * np.abs(r0).max())
 
 
-@pytest.mark.parametrize("shading", ["fragment", "vertex"])
+# (The fragment case in the slow set: the same loop, ~12 s of the default run.)
+@pytest.mark.parametrize("shading", [pytest.param("fragment", marks=pytest.mark.slow), "vertex"])
 def test_products_blocked_equal_unblocked(shading, monkeypatch):
     # The nonlinear tangents a block of points at a time (`_rest_tangents`), blocks that
     # do not divide the points (the last one overlaps the one before), against one block.
