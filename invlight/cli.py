@@ -653,6 +653,7 @@ def _fit_many(a) -> int:
         disable=not show, dynamic_ncols=True,
     )  # fmt: skip
     failures, interrupted = 0, False
+    writing: dict = {}  # the sets whose fit.json this run began to write
 
     def say(line: str) -> None:  # a line per failure as it happens, above the bar
         if show:
@@ -683,6 +684,7 @@ def _fit_many(a) -> int:
         for item, r in results:
             fit_path = a.out / r.name / "fit.json"
             if isinstance(r, fitters.SetFit):
+                writing[r.name] = item
                 fitters.write_json(fit_path, r.fit)
                 rows[r.name] = fitters.summary_row(r.name, item, r, fit_path=fit_path)
                 if not r.converged:
@@ -702,6 +704,11 @@ def _fit_many(a) -> int:
         if client is not None:
             client.close()
         bar.close()
+    for name, item in writing.items():  # a Ctrl-C just after a fit.json was written
+        fit_path = a.out / name / "fit.json"
+        done = None if name in rows else fitters.completed(fit_path, fitters.content_hash(item))
+        if done is not None:
+            rows[name] = fitters.summary_row(name, item, done, fit_path=fit_path)
     ordered = [rows[n] for n in names if n in rows]
     unfinished = [n for n in names if n not in rows]
     csv_path, _ = fitters.write_summary(
