@@ -362,8 +362,8 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         t0 = time.perf_counter()
         trial = np.asarray(y_eval, np.float64)
         at = _moved(u, moving, d, trial)
-        values = np.asarray(space.values_at(at), dtype)
-        G, g, r = value_gram(space.residuals, values, problem, smoothing)
+        here = space.values_at(at)
+        G, g, r = value_gram(space.residuals, np.asarray(here, dtype), problem, smoothing)
         # To z: v = v(u), u = u0 + d z, so J_z = J_v diag(dv/du d) over the moving scalars.
         scale = (space.dvalue_du(at) * d)[moving]
         rows = np.asarray(space.active)[moving]
@@ -384,7 +384,7 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
             # would only confirm it is not taken.
             step = np.linalg.lstsq(hessian, -grad, rcond=None)[0]
             past = _moved(u, moving, d, trial + step)
-            done = ok = _settled(space.values_at(at), space.values_at(past), settings.rtol)
+            done = ok = _settled(here, space.values_at(past), settings.rtol)
         seconds = time.perf_counter() - t0
         size = float(np.max(np.abs(z_new - z))) if len(z) else 0.0
         z = z_new

@@ -653,7 +653,7 @@ def _fit_many(a) -> int:
         disable=not show, dynamic_ncols=True,
     )  # fmt: skip
     failures, interrupted = 0, False
-    writing: dict = {}  # the sets whose fit.json this run began to write
+    writing = None  # (name, item) of a set whose fit.json is written but not yet recorded
 
     def say(line: str) -> None:  # a line per failure as it happens, above the bar
         if show:
@@ -684,9 +684,10 @@ def _fit_many(a) -> int:
         for item, r in results:
             fit_path = a.out / r.name / "fit.json"
             if isinstance(r, fitters.SetFit):
-                writing[r.name] = item
+                writing = (r.name, item)
                 fitters.write_json(fit_path, r.fit)
                 rows[r.name] = fitters.summary_row(r.name, item, r, fit_path=fit_path)
+                writing = None
                 if not r.converged:
                     failures += 1
                     say(f"{r.status}: {r.name}: {r.stats.get('steps')} steps; wrote {fit_path}")
@@ -704,9 +705,10 @@ def _fit_many(a) -> int:
         if client is not None:
             client.close()
         bar.close()
-    for name, item in writing.items():  # a Ctrl-C just after a fit.json was written
+    if writing is not None and writing[0] not in rows:  # Ctrl-C as its fit.json was written
+        name, item = writing
         fit_path = a.out / name / "fit.json"
-        done = None if name in rows else fitters.completed(fit_path, fitters.content_hash(item))
+        done = fitters.completed(fit_path, fitters.content_hash(item))
         if done is not None:
             rows[name] = fitters.summary_row(name, item, done, fit_path=fit_path)
     ordered = [rows[n] for n in names if n in rows]
