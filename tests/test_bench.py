@@ -130,6 +130,36 @@ def test_whole_process_rows(tmp_path, tiny):
     assert h["process_repeat"]["scipy_over_invlight"] > 0
 
 
+def test_interleaved_rows_time_the_headline_in_alternation(tiny):
+    """scipy 2-point, the default fit and `--quality fast`, round after round: each row's
+    seconds the median of its rounds, the invlight rows' ratios scipy's time over theirs
+    in the same round; the headline reports the median ratio."""
+    case, _ = tiny
+    rows = []
+    runs.interleaved(case, 3, lambda r: rows.append(r))
+    assert [(r["method"], r["quality"], r["peer"]) for r in rows] == [
+        ("scipy-trf-2point", None, True), ("invlight-lm", None, False),
+        ("invlight-lm", "fast", False),
+    ]  # fmt: skip
+    assert [r["default"] for r in rows] == [False, True, False]
+    peer = rows[0]["times"]
+    for r in rows:
+        assert r["sweep"] == "interleaved" and r["repeats"] == len(r["times"]) == 3
+        assert r["seconds"] == pytest.approx(np.median(r["times"]), abs=1e-3)
+    for r in rows[1:]:
+        assert r["ratios"] == pytest.approx([p / t for p, t in zip(peer, r["times"])])
+    assert rows[0]["param_error"] < 1e-4 and rows[1]["param_error"] < 1e-4
+    assert not any(report._comparable(r) for r in rows)  # (not in the per-row headline)
+    h = report.headline(rows)
+    for name, r in (("default", rows[1]), ("fast", rows[2])):
+        got = h[f"interleaved_{name}"]
+        assert got["scipy_2point_over_invlight"] == pytest.approx(np.median(r["ratios"]))
+        assert got["lowest"] <= got["scipy_2point_over_invlight"] <= got["highest"]
+    assert "timed in alternation with scipy trf 2-point (3 rounds)" in "\n".join(
+        report.headline_lines(h)
+    )
+
+
 def test_quick_plan_covers_every_solver_dtype_peer_and_mode(tmp_path):
     """What a quick run always does (its non-optional jobs, which no deadline skips)."""
     jobs, ref = plan.plan("quick", cases.Cases(), tmp_path)
@@ -146,6 +176,7 @@ def test_quick_plan_covers_every_solver_dtype_peer_and_mode(tmp_path):
     assert jacs == {"2-point", "jax"}
     assert any(fn.func is runs.adam_sweep for fn in always)
     assert any(fn.func is process.process_rows for fn in always)
+    assert any(fn.func is runs.interleaved for fn in always)
     optional = [job.fn.keywords for job in jobs if job.optional]
     assert all(s in [kw.get("subsample") for kw in fits + optional] for s in plan.SCHEDULES)
 

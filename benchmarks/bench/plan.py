@@ -18,6 +18,8 @@ ADAM_RATES = (1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
 # The whole-process rows' set (views, size): spot_sphere, vertex shading, cutoff held.
 PROCESS = dict(full=(6, 192), quick=(4, 96))
 
+# Rounds of `runs.interleaved` (scipy 2-point, the default fit, the fastest preset).
+INTERLEAVED_ROUNDS = dict(quick=5, full=9)
 # Quick mode: optional jobs start only before this much wall time (one that compiles can
 # take 30 s on a loaded 2-core machine; the whole run is meant to take ~3 minutes).
 QUICK_DEADLINE_S = 120.0
@@ -99,6 +101,8 @@ def plan(kind: str, cases: Cases, out=None) -> tuple[list[Job], dict]:
     # first; those at full resolution reuse compiled steps of the rows above.
     for name, q in fitters.QUALITIES.items():
         add(inv, fixed, quality=name, sweep="quality", **(head if name == "fast" else {}), **q)
+    # The headline's ratios again, its contenders timed in alternation (each warm now).
+    add(runs.interleaved, fixed, INTERLEAVED_ROUNDS["quick" if quick else "full"], emits=True)
     for tol in (1e-4, 1e-6) if quick else TOLERANCES:
         add(sci, fixed, jac="2-point", tol=tol, sweep="tolerance", optional=quick)
         add(sci, fixed, jac="jax", tol=tol, sweep="tolerance", optional=quick)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import math
+import statistics
 from pathlib import Path
 
 from matplotlib.figure import Figure
@@ -26,7 +27,7 @@ def _comparable(r, target=TARGET) -> bool:
         and r.get("noise") == "none"
         and r.get("free") == "no-cutoff"
         and r.get("mode") == "fragment"
-        and r.get("sweep") != "process"
+        and r.get("sweep") not in ("process", "interleaved")
     )
 
 
@@ -72,6 +73,15 @@ def headline(rows) -> dict:
         h[f"default_step_cost_in_forward_evals_{mode}"] = (
             d[0]["step_cost_in_forward_evals"] if d else None
         )
+    for r in rows:  # the ratios of `runs.interleaved`, round by round
+        if r.get("sweep") == "interleaved" and r.get("ratios"):
+            h["interleaved_" + ("fast" if r.get("quality") == "fast" else "default")] = dict(
+                rounds=len(r["ratios"]),
+                invlight_seconds=r["seconds"],
+                scipy_2point_over_invlight=statistics.median(r["ratios"]),
+                lowest=min(r["ratios"]),
+                highest=max(r["ratios"]),
+            )
     proc = [r for r in rows if r.get("sweep") == "process" and r.get("status") != "error"]
     for run in ("first", "repeat"):
         got = {r["method"]: r for r in proc if r.get("run") == run}
@@ -110,6 +120,15 @@ def headline_lines(h) -> list[str]:
         f"{f(h.get('default_step_cost_in_forward_evals_fragment'))}, vertex "
         f"{f(h.get('default_step_cost_in_forward_evals_vertex'))}",
     ]
+    for name, what in (("default", "the default fit"), ("fast", "`--quality fast`")):
+        p = h.get(f"interleaved_{name}")
+        if p:
+            lines.append(
+                f"- timed in alternation with scipy trf 2-point ({p['rounds']} rounds): {what} "
+                f"{f(p['invlight_seconds'], '.3g')} s, **scipy / invlight = "
+                f"{x(p['scipy_2point_over_invlight'])}** (the median of the rounds' ratios; "
+                f"{x(p['lowest'])} to {x(p['highest'])})"
+            )
     for run in ("first", "repeat"):
         p = h.get(f"process_{run}")
         if p and p["scipy_over_invlight"] is not None:
@@ -211,6 +230,10 @@ NOTES = (
     "step (`result.stats` solve_seconds / steps, of the median-timed run); step / fwd is "
     "that in units of one jitted forward evaluation (fwd ms) of the same residual.",
     "default: the fit `invlight fit SET` runs with no flags (lm, float64, every pixel).",
+    "interleaved: scipy trf 2-point, the default fit and `--quality fast` (each warm from "
+    "its own row) timed in turn, round after round, their order rotated: the headline's "
+    "alternation ratios are the median of each round's scipy / invlight, which a machine "
+    "whose speed drifts between rows (by a quarter within one run here) does not move.",
     "subsample=0.0625,1 (and the like): fitters' coarse-to-fine schedule, one fit that "
     "solves on 1/16 of the covered pixels, then refines on all of them.",
     "scipy: least_squares(method='trf', x_scale='jac') on u (fitters' unconstrained "

@@ -306,6 +306,50 @@ def run_invlight(
         return _failed(base, e)
 
 
+def interleaved(case: Case, rounds: int, emit) -> None:
+    """The headline's three contenders timed in alternation, `rounds` times (each already
+    warm from its own row): scipy trf 2-point, the default fit and the fastest preset,
+    their order rotated from round to round.  A shared machine drifts by tens of percent
+    over the minutes between rows; within a round, each invlight fit is timed beside the
+    peer, so the per-round ratios (scipy / invlight) measure the engine, not the drift.
+    Emits one row per contender (sweep "interleaved"): seconds, the median over the
+    rounds; `ratios` (the invlight rows), scipy's time over its own in each round."""
+    fast = fitters.QUALITIES["fast"]
+
+    def fit(**options):
+        return fitters.fit(case.scene, case.images, free=case.free, gbufs=case.gbufs, **options)
+
+    contenders = {
+        "scipy-trf-2point": peers.trf_solver(case, jac="2-point"),
+        "invlight-lm": fit,
+        "invlight-lm fast": lambda: fit(**fast),
+    }
+    names = list(contenders)
+    times, last = {name: [] for name in names}, {}
+    for i in range(rounds):
+        for name in names[i % 3 :] + names[: i % 3]:
+            t0 = time.perf_counter()
+            last[name] = contenders[name]()
+            times[name].append(time.perf_counter() - t0)
+    peer = times[names[0]]
+    for name in names:
+        quality = "fast" if name.endswith("fast") else None
+        ratios = None if name == names[0] else [p / t for p, t in zip(peer, times[name])]
+        out = last[name]
+        values = peers.values_of(case, out.u) if name == names[0] else [
+            p["value"] for p in out.parameters
+        ]  # fmt: skip
+        error, worst = case.param_error(values)
+        emit(row(
+            sweep="interleaved", method=name.split()[0], peer=name == names[0],
+            library="scipy" if name == names[0] else "invlight", quality=quality,
+            default=name == "invlight-lm", dtype=fast["dtype"] if quality else "float64",
+            seconds=statistics.median(times[name]), repeats=rounds,
+            times=times[name], param_error=error, worst_parameter=worst,
+            ratios=ratios, status="converged", **case.describe,
+        ))  # fmt: skip
+
+
 def run_scipy(
     case: Case, *, jac="2-point", tol=None, repeats=3, budget_s=10.0, sweep="peer", x_scale="jac"
 ) -> dict:
