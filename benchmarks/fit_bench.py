@@ -1,6 +1,6 @@
 """The fit benchmark, as `invlight bench` runs it.
 
-python benchmarks/fit_bench.py [--quick] --out DIR
+    python benchmarks/fit_bench.py [--quick] --out DIR
 """
 
 import sys

@@ -44,47 +44,28 @@ def main():
     print(f"G-buffer, 512x512 view, {len(big.faces)} triangles: {t * 1e3:.0f} ms (target < 500)")
 
     mesh = trimesh.creation.icosphere(subdivisions=5)  # 20k faces
-    lights = (
-        Light(
-            position=(1.5, 2.0, 2.5, 1.0),
-            spot_direction=(-1.5, -2.0, -2.5),
-            spot_cutoff=25.0,
-            spot_exponent=6.0,
-            attenuation=(0.6, 0.15, 0.05),
-        ),
-        Light(position=(-1.0, 1.0, 1.0, 0.0), diffuse=(0.3, 0.3, 0.6)),
-    )
+    lights = (Light(position=(1.5, 2.0, 2.5, 1.0), spot_direction=(-1.5, -2.0, -2.5),
+                    spot_cutoff=25.0, spot_exponent=6.0, attenuation=(0.6, 0.15, 0.05)),
+              Light(position=(-1.0, 1.0, 1.0, 0.0), diffuse=(0.3, 0.3, 0.6)))
     material = Material(diffuse=(0.7, 0.6, 0.5), specular=(0.5, 0.5, 0.5), shininess=24.0)
     model = LightModel(local_viewer=True)
-    views = tuple(
-        SimpleNamespace(view=v, projection=perspective(40, 1, 0.5, 10), width=256, height=256)
-        for v in orbit(8, (0, 0, 0), 3.5)
-    )
-    scene = SimpleNamespace(
-        mesh=mesh,
-        vertex_normals=np.asarray(mesh.vertex_normals),
-        material=material,
-        lights=lights,
-        light_model=model,
-        views=views,
-        shading="fragment",
-    )
+    views = tuple(SimpleNamespace(view=v, projection=perspective(40, 1, 0.5, 10), width=256,
+                                  height=256) for v in orbit(8, (0, 0, 0), 3.5))
+    scene = SimpleNamespace(mesh=mesh, vertex_normals=np.asarray(mesh.vertex_normals),
+                            material=material, lights=lights, light_model=model,
+                            views=views, shading="fragment")
     t = time.perf_counter()
     gbs = gbuffers(scene)
-    print(
-        f"G-buffers, 8 views at 256x256, {len(mesh.faces)} faces: "
-        f"{(time.perf_counter() - t) * 1e3:.0f} ms"
-    )
+    print(f"G-buffers, 8 views at 256x256, {len(mesh.faces)} faces: "
+          f"{(time.perf_counter() - t) * 1e3:.0f} ms")
     for mode in ("fragment", "vertex"):
         frames = prepare(scene, mode, np.float32, gbs)
         t = time.perf_counter()
         render(scene, gbufs=gbs, frames=frames)
         first = time.perf_counter() - t
         t = median_time(lambda: render(scene, gbufs=gbs, frames=frames))
-        print(
-            f"render {mode:8s} 8 x 256x256: {t * 1e3:.1f} ms after compiling "
-            f"({first:.2f} s first call; target < 50 ms)"
-        )
+        print(f"render {mode:8s} 8 x 256x256: {t * 1e3:.1f} ms after compiling "
+              f"({first:.2f} s first call; target < 50 ms)")
     try:
         import mesa_gl
 
@@ -93,18 +74,8 @@ def main():
             raise RuntimeError(why)
         total = 0.0
         for v in views:
-            _, s = mesa_gl.render_timed(
-                mesh.vertices,
-                scene.vertex_normals,
-                mesh.faces,
-                v.view,
-                v.projection,
-                256,
-                256,
-                material,
-                lights,
-                model,
-            )
+            _, s = mesa_gl.render_timed(mesh.vertices, scene.vertex_normals, mesh.faces,
+                                        v.view, v.projection, 256, 256, material, lights, model)
             total += s
         print(f"Mesa (llvmpipe) fixed-function render of the same 8 views: {total * 1e3:.1f} ms")
     except Exception as e:  # the peer is optional
