@@ -145,6 +145,7 @@ def test_interleaved_rows_time_the_headline_in_alternation(tiny):
     peer = rows[0]["times"]
     for r in rows:
         assert r["sweep"] == "interleaved" and r["repeats"] == len(r["times"]) == 3
+        assert r["status"] == "converged"
         assert r["seconds"] == pytest.approx(np.median(r["times"]), abs=1e-3)
     for r in rows[1:]:
         assert r["ratios"] == pytest.approx([p / t for p, t in zip(peer, r["times"])])

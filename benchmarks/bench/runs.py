@@ -336,9 +336,10 @@ def interleaved(case: Case, rounds: int, emit) -> None:
         quality = "fast" if name.endswith("fast") else None
         ratios = None if name == names[0] else [p / t for p, t in zip(peer, times[name])]
         out = last[name]
-        values = peers.values_of(case, out.u) if name == names[0] else [
-            p["value"] for p in out.parameters
-        ]  # fmt: skip
+        if name == names[0]:
+            values, status = peers.values_of(case, out.u), out.status
+        else:
+            values, status = [p["value"] for p in out.parameters], out.stats.status.name
         error, worst = case.param_error(values)
         emit(row(
             sweep="interleaved", method=name.split()[0], peer=name == names[0],
@@ -346,7 +347,7 @@ def interleaved(case: Case, rounds: int, emit) -> None:
             default=name == "invlight-lm", dtype=fast["dtype"] if quality else "float64",
             seconds=statistics.median(times[name]), repeats=rounds,
             times=times[name], param_error=error, worst_parameter=worst,
-            ratios=ratios, status="converged", **case.describe,
+            ratios=ratios, status=status, **case.describe,
         ))  # fmt: skip
 
 
