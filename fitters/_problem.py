@@ -207,9 +207,9 @@ def make_problem(
         k &= opaque
         keep.append(k)
         pixels.append(_host(np.asarray(gb.pixel)[k], np.int32))
-        observed.append(np.compress(k, obs, axis=0))  # (obs[k], 4-10x faster)
-        clipped = clips_at_one(scene, i)
-        censored.append(observed[-1] >= 1.0 if clipped else np.zeros(observed[-1].shape, bool))
+        seen = np.compress(k, obs, axis=0)  # (obs[k], 4-10x faster)
+        observed.append(seen)
+        censored.append(seen >= 1.0 if clips_at_one(scene, i) else np.zeros(seen.shape, bool))
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     frames = prepare(scene, mode, dtype, gbufs, keep)
@@ -238,7 +238,8 @@ def _pairs(frames: Frames, w, censored) -> list[Pairs | None]:
     """Each chunk's `Pairs` (vertex mode) or None (fragment mode), given each pixel's
     sqrt view weight `w` (K,) and `censored` (K, 3).  A chunk's pixels are consecutive
     in the views' order."""
-    cens = None
+    vertex = any(chunk.corners is not None for chunk in frames.chunks)
+    cens = censored.any(axis=1) if vertex else None  # (fragment mode needs none)
     found, start = [], 0
     for chunk in frames.chunks:
         if chunk.corners is None:
@@ -246,7 +247,6 @@ def _pairs(frames: Frames, w, censored) -> list[Pairs | None]:
             start += chunk.positions[0].shape[0]
             continue
         k = chunk.weights[0].shape[0]
-        cens = censored.any(axis=1) if cens is None else cens
         found.append(Pairs.of(chunk, w[start : start + k], cens[start : start + k]))
         start += k
     return found

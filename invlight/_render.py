@@ -146,12 +146,12 @@ def _is_rigid(view) -> bool:
 def _points(scene, view, gb: GBuffer, mode: str, keep, rigid: bool):
     """(positions, normals, eye or None, corners, weights) of one view in its frame."""
     M = np.asarray(view.view, np.float64)
-    rows = lambda x: np.compress(keep, x, axis=0)  # noqa: E731 (x[keep], 4-10x faster)
+    kept = lambda x: np.compress(keep, x, axis=0)  # noqa: E731 (x[keep], 4-10x faster)
     if mode == "fragment":
         if rigid:
-            P, n = rows(gb.position_world), rows(gb.normal_world)
+            P, n = kept(gb.position_world), kept(gb.normal_world)
         else:
-            P, n = rows(gb.position_eye), rows(gb.normal_eye)
+            P, n = kept(gb.position_eye), kept(gb.normal_eye)
         corners = weights = None
     else:
         faces = np.asarray(scene.mesh.faces)[gb.triangle[keep]]
@@ -160,7 +160,7 @@ def _points(scene, view, gb: GBuffer, mode: str, keep, rigid: bool):
         seen = np.zeros(len(scene.mesh.vertices), bool)
         seen[faces] = True
         used, corners = np.flatnonzero(seen), (np.cumsum(seen) - 1)[faces]
-        weights = rows(gb.barycentric)
+        weights = kept(gb.barycentric)
         P = np.asarray(scene.mesh.vertices, np.float64)[used]
         n = np.asarray(scene.vertex_normals, np.float64)[used]
         if not rigid:

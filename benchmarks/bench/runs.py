@@ -319,35 +319,34 @@ def interleaved(case: Case, rounds: int, emit) -> None:
     def fit(**options):
         return fitters.fit(case.scene, case.images, free=case.free, gbufs=case.gbufs, **options)
 
-    contenders = {
-        "scipy-trf-2point": peers.trf_solver(case, jac="2-point"),
-        "invlight-lm": fit,
-        "invlight-lm fast": lambda: fit(**fast),
-    }
-    names = list(contenders)
-    times, last = {name: [] for name in names}, {}
+    def fitted(result):  # (values, status) of a fit
+        return [p["value"] for p in result.parameters], result.stats.status.name
+
+    def solved(outcome):  # (values, status) of scipy's solve
+        return peers.values_of(case, outcome.u), outcome.status
+
+    invlight = dict(peer=False, library="invlight", quality=None)
+    contenders = [  # (the row's fields, the run, what it found)
+        (dict(method="scipy-trf-2point", peer=True, library="scipy", quality=None,
+              dtype="float64", default=False), peers.trf_solver(case, jac="2-point"), solved),
+        (dict(invlight, method="invlight-lm", dtype="float64", default=True), fit, fitted),
+        (dict(invlight, method="invlight-lm", dtype=fast["dtype"], default=False,
+              quality="fast"), lambda: fit(**fast), fitted),
+    ]  # fmt: skip
+    times, last = [[] for _ in contenders], [None] * len(contenders)
     for i in range(rounds):
-        for name in names[i % 3 :] + names[: i % 3]:
+        for k in np.roll(np.arange(len(contenders)), -i):
             t0 = time.perf_counter()
-            last[name] = contenders[name]()
-            times[name].append(time.perf_counter() - t0)
-    peer = times[names[0]]
-    for name in names:
-        quality = "fast" if name.endswith("fast") else None
-        ratios = None if name == names[0] else [p / t for p, t in zip(peer, times[name])]
-        out = last[name]
-        if name == names[0]:
-            values, status = peers.values_of(case, out.u), out.status
-        else:
-            values, status = [p["value"] for p in out.parameters], out.stats.status.name
+            last[k] = contenders[k][1]()
+            times[k].append(time.perf_counter() - t0)
+    for (fields, _, read), seconds, out in zip(contenders, times, last):
+        values, status = read(out)
         error, worst = case.param_error(values)
+        ratios = None if fields["peer"] else [p / t for p, t in zip(times[0], seconds)]
         emit(row(
-            sweep="interleaved", method=name.split()[0], peer=name == names[0],
-            library="scipy" if name == names[0] else "invlight", quality=quality,
-            default=name == "invlight-lm", dtype=fast["dtype"] if quality else "float64",
-            seconds=statistics.median(times[name]), repeats=rounds,
-            times=times[name], param_error=error, worst_parameter=worst,
-            ratios=ratios, status=status, **case.describe,
+            sweep="interleaved", **fields, seconds=statistics.median(seconds), repeats=rounds,
+            times=seconds, param_error=error, worst_parameter=worst, ratios=ratios,
+            status=status, **case.describe,
         ))  # fmt: skip
 
 
