@@ -18,6 +18,7 @@ from invlight import (
     Frames,
     InvlightError,
     basis_channel,
+    basis_colours,
     blend,
     on_device,
     prepare,
@@ -437,7 +438,8 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
     channels): the nonlinear values' tangents (shininess, attenuation, the spot) in
     forward mode through the lighting, the colours' from the basis images.  The colours
     enter only through the basis' constant and T x 3 colours, scalars, whose tangents come
-    from one point; the factors are those of the pass."""
+    from the records alone (`basis_colours`: no point shaded); the factors are those of
+    the pass."""
     chunks = problem.frames.chunks
     model = res.scene.light_model
     shade = lambda *r: [shade_basis(*r, c, spot_smoothing, channels=True) for c in chunks]  # noqa: E731
@@ -453,12 +455,11 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
         if b is rest:
             tangents.append([list(t) for t in tangent])
             continue
-        _, (dconstant, dcolours, *_) = _block_tangents(
-            res, values, b, lambda *r: shade_basis(*r, _slice(chunks[0], 0, 1), spot_smoothing)
-        )
         reach = [jnp.array(_reaching(channels, c)) for c in range(3)]
         block_rows = []
         for chunk, (constant, colours, factors, _) in zip(chunks, primal):
+            colouring = lambda *r, chunk=chunk: _basis_colours(r, chunk)  # noqa: E731
+            _, (dconstant, dcolours) = _block_tangents(res, values, b, colouring)
             size = chunk.positions[0].shape[0]
             rows = []
             for c in range(3):
@@ -491,9 +492,7 @@ def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
         (_, _, factors, channels), (_, _, _, dchannels) = _block_tangents(res, values, rest, shade)
         return list(factors) + list(channels) + list(dchannels)
 
-    constant, colours, *_ = shade_basis(
-        *records(res.scene, list(res.params), list(values)), _slice(chunk, 0, 1), spot_smoothing
-    )
+    constant, colours = _basis_colours(records(res.scene, list(res.params), list(values)), chunk)
     T = colours.shape[0]
     if size <= block:
         out = one(chunk)
@@ -514,9 +513,13 @@ def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
     return (constant, colours, tuple(out[:T]), tuple(out[T : T + 3])), out[T + 3 :]
 
 
+def _basis_colours(records, chunk: Chunk):
+    """The chunk's basis constant and colours (`shade_basis`'), from the records alone."""
+    return basis_colours(*records, orthographic=chunk.orthographic, dtype=chunk.positions[0].dtype)
+
+
 def _slice(chunk: Chunk, at, size: int) -> Chunk:
-    """The chunk's points at.. at + size alone (`at` may be traced); the basis' constant
-    and colours, which do not depend on the points, come from `_slice(chunk, 0, 1)`."""
+    """The chunk's points at.. at + size alone (`at` may be traced)."""
     cut = lambda x: jax.lax.dynamic_slice_in_dim(x, at, size)  # noqa: E731
     part = lambda v: None if v is None else tuple(cut(x) for x in v)  # noqa: E731
     ortho = chunk.orthographic

@@ -44,6 +44,7 @@ from ._scene import save_scene as save_scene
 from ._scene import scene_file as scene_file
 from ._scene import scene_to_dict as scene_to_dict
 from ._shade import basis_channel as basis_channel
+from ._shade import basis_colours as basis_colours
 from ._shade import shade as shade
 from ._shade import shade_basis_soa as shade_basis_soa
 from ._shade import shade_soa as shade_soa

@@ -34,7 +34,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from ._records import Light, LightModel, Material, is_concrete
 
-__all__ = ["basis_channel", "shade", "shade_basis_soa", "shade_soa"]
+__all__ = ["basis_channel", "basis_colours", "shade", "shade_basis_soa", "shade_soa"]
 
 
 def _is_zero(x) -> bool:
@@ -159,11 +159,12 @@ def _attenuation(k, d):
 
 def _spot(cos_angle: Callable, light: Light, dtype, smoothing=None):
     """(-VP . s)^r inside the cone, 0 outside, 1 for cutoff 180; `cos_angle()` is -VP . s.
+    (Not called for a cutoff that is concretely 180: `_scaled`.)
 
     The boundary counts as inside (the spec's >=; Mesa uses >, which differs only on
     the measure-zero boundary itself, e.g. the exact axis of a cone with cutoff 0).
     `smoothing` (degrees, for fitters) replaces the step at the cone's edge by a sigmoid
-    about that wide in angle; 0 or None is GL's exact step.  None for cutoff 180.
+    about that wide in angle; 0 or None is GL's exact step.
     """
     cutoff = light.spot_cutoff
 
@@ -183,8 +184,6 @@ def _spot(cos_angle: Callable, light: Light, dtype, smoothing=None):
         exponent = jnp.asarray(light.spot_exponent, dtype)
         return edge * _pow(jnp.maximum(cos_a, 0), exponent)
 
-    if _equals(cutoff, 180):
-        return None
     return _choose(cutoff == 180, lambda: jnp.ones((), dtype), cone)
 
 
@@ -195,13 +194,68 @@ def _times(a, b):
     return a if b is None else a * b
 
 
-def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smoothing):
-    """One light's per-point factors and the colours they scale.
+_TERMS = ("ambient", "diffuse", "specular")
 
-    Returns a list of (factor, colour): `factor` (N,) (or None for 1: the light's
-    att*spot when it is unattenuated and no spotlight), `colour` a (3,) array of the
-    channels it multiplies.  The light's contribution is the sum of factor * colour.
-    """
+
+def _present(material: Material, light: Light) -> list[str]:
+    """The light's terms that are not concretely zero, in `_TERMS`' order."""
+    return [
+        t for t in _TERMS if not (_is_zero(getattr(material, t)) or _is_zero(getattr(light, t)))
+    ]
+
+
+def _scaled(light: Light, model: LightModel, orthographic) -> tuple[bool, bool]:
+    """(attenuated, spotted): whether the light's attenuation, and its spot factor, may
+    differ from 1 (are not concretely 1).  A light that is neither scales nothing: its
+    ambient term is a constant."""
+    # The seed's rule: unattenuated in orthographic views (`orthographic` may be per point).
+    seed_rule = orthographic if model.orthographic_unattenuated else False
+    attenuated = not (seed_rule is True or _equals(light.attenuation, (1.0, 0.0, 0.0)))
+    return attenuated, not _equals(light.spot_cutoff, 180)
+
+
+def basis_colours(material, lights, light_model=LightModel(), *, orthographic=False, dtype):
+    """(constant (3,), colours (T, 3)) of `shade_basis_soa`'s split, from the records alone
+    (no point is shaded): `constant` the emission and the ambient terms no factor scales,
+    `colours` the products of a material and a light colour that the T factors scale."""
+    constant, colours = _colours(material, lights, light_model, orthographic, dtype)
+    return (
+        jnp.broadcast_to(jnp.asarray(constant, dtype), (3,)),
+        jnp.reshape(jnp.asarray(colours, dtype), (-1, 3)),
+    )
+
+
+def _colours(material, lights, light_model, orthographic, dtype):
+    """`basis_colours` as (constant, [colour (3,), ...]), NumPy where the records are
+    concrete (constant arithmetic done now, not traced)."""
+
+    def c(x):
+        return _const(x, dtype)
+
+    constant = np.zeros(3, dtype)
+    if not _is_zero(material.emission):
+        constant = constant + c(material.emission)
+    if not (_is_zero(material.ambient) or _is_zero(light_model.ambient)):
+        constant = constant + c(material.ambient) * c(light_model.ambient)
+    colours = []
+    for light in lights:
+        unscaled = not any(_scaled(light, light_model, orthographic))
+        for t in _present(material, light):
+            colour = c(getattr(material, t)) * c(getattr(light, t))
+            if t == "ambient" and unscaled:
+                constant = constant + colour
+            else:
+                colours.append(colour)
+    return constant, colours
+
+
+def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smoothing):
+    """One light's per-point factors (N,), one per colour it adds to `basis_colours`: its
+    present terms (`_present`) but an ambient one that nothing scales."""
+    terms = _present(material, light)
+    attenuated, spotted = _scaled(light, model, orthographic)
+    if not terms or terms == ["ambient"] and not (attenuated or spotted):
+        return []
 
     def c(x):
         return _const(x, dtype)
@@ -223,30 +277,24 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
     VP, d = _choose(is_directional, directional, positional)
 
     scale = None
-    # The seed's rule: unattenuated in orthographic views (`orthographic` may be per point).
-    seed_rule = orthographic if model.orthographic_unattenuated else False
-    if not (seed_rule is True or _equals(light.attenuation, (1.0, 0.0, 0.0))):
+    if attenuated:
         one = jnp.ones((), dtype)
         scale = _choose(is_directional, lambda: one, lambda: _attenuation(c(light.attenuation), d))
+        seed_rule = orthographic if model.orthographic_unattenuated else False
         if seed_rule is not False:
             scale = jnp.where(seed_rule, 1, scale)
-    # The spotlight applies to directional lights too (the spec's VP is their direction;
-    # Mesa, the reference, does the same).
-    spot_axis = lambda: _direction(tuple(c(light.spot_direction)), dtype)  # noqa: E731
-    scale = _times(scale, _spot(lambda: -_dot(VP, spot_axis()), light, dtype, smoothing))
+    if spotted:
+        # The spotlight applies to directional lights too (the spec's VP is their
+        # direction; Mesa, the reference, does the same).
+        axis = lambda: _direction(tuple(c(light.spot_direction)), dtype)  # noqa: E731
+        scale = _times(scale, _spot(lambda: -_dot(VP, axis()), light, dtype, smoothing))
 
-    terms = []
-    if not (_is_zero(material.ambient) or _is_zero(light.ambient)):
-        terms.append((scale, c(material.ambient) * c(light.ambient)))
-    has_diffuse = not (_is_zero(material.diffuse) or _is_zero(light.diffuse))
-    has_specular = not (_is_zero(material.specular) or _is_zero(light.specular))
-    if has_diffuse or has_specular:
+    factors = [scale] if "ambient" in terms and scale is not None else []
+    if "diffuse" in terms or "specular" in terms:
         n_dot_vp = _dot(n, VP)
-    if has_diffuse:
-        terms.append(
-            (_times(scale, jnp.maximum(n_dot_vp, 0)), c(material.diffuse) * c(light.diffuse))
-        )
-    if has_specular:
+    if "diffuse" in terms:
+        factors.append(_times(scale, jnp.maximum(n_dot_vp, 0)))
+    if "specular" in terms:
         lit = n_dot_vp > 0
         if _is_zero(material.shininess):
             highlight = jnp.where(lit, 1, 0).astype(dtype)
@@ -254,8 +302,8 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
             h, _ = _normalize(tuple(VP[i] + E[i] for i in range(3)))
             n_dot_h = jnp.maximum(_dot(n, h), 0)
             highlight = jnp.where(lit, _pow(n_dot_h, c(material.shininess)), 0)
-        terms.append((_times(scale, highlight), c(material.specular) * c(light.specular)))
-    return terms
+        factors.append(_times(scale, highlight))
+    return factors
 
 
 BLOCK = 2048  # points per block of the blocked evaluation (see `shade_soa`)
@@ -375,24 +423,23 @@ def shade_basis_soa(
     pass: (constant, colours, factors, channels).  Arguments as for `shade_soa`."""
     dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
 
-    def terms(*xs):
-        P, n, E, ortho = _unpack(xs, eye, orthographic, per_point)
-        return _terms(P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing)
-
-    # The constant and colours from one point (they do not depend on it).
-    constant, scaled = terms(*(x[:1] for x in arrays))
-    colours = jnp.reshape(jnp.asarray([col for _, col in scaled], dtype), (-1, 3))
+    constant, colours = basis_colours(
+        material, lights, light_model, orthographic=orthographic, dtype=dtype
+    )
 
     def block(*xs):
-        constant, scaled = terms(*xs)
+        P, n, E, ortho = _unpack(xs, eye, orthographic, per_point)
+        constant, scaled = _terms(
+            P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing
+        )
         factors = tuple(jnp.broadcast_to(f, xs[0].shape) for f, _ in scaled)
         if not channels:
             return factors
         return factors + _channels(constant, scaled, light_model, xs[0].shape)
 
-    out = tuple(_blocked(block, arrays, size)) if scaled or channels else ()
-    basis = (jnp.broadcast_to(jnp.asarray(constant, dtype), (3,)), colours, out[: len(scaled)])
-    return (*basis, out[len(scaled) :]) if channels else basis
+    T = colours.shape[0]
+    out = tuple(_blocked(block, arrays, size)) if T or channels else ()
+    return (constant, colours, out[:T], out[T:]) if channels else (constant, colours, out)
 
 
 def _shade_points(
@@ -448,28 +495,18 @@ def _shade_rows(P, n, E, orthographic, material, lights, light_model, dtype, spo
 def _terms(P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing):
     """(constant (3,), [(factor, colour (3,)), ...]): the colour is constant + the sum of
     factor * colour, each factor per point."""
-
-    def c(x):
-        return _const(x, dtype)
-
-    constant = np.zeros(3, dtype)
-    if not _is_zero(material.emission):
-        constant = constant + c(material.emission)
-    if not (_is_zero(material.ambient) or _is_zero(light_model.ambient)):
-        constant = constant + c(material.ambient) * c(light_model.ambient)
+    constant, colours = _colours(material, lights, light_model, orthographic, dtype)
     if E is None:
         if light_model.local_viewer:
             E = _normalize(tuple(-x for x in P))[0]
         else:
             E = (jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.ones((), dtype))
-    terms = []
+    factors = []
     for light in lights:
-        terms += _light(P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing)
-    # Unscaled terms (a light's ambient with att = spot = 1) are constants too.
-    for factor, colour in terms:
-        if factor is None:
-            constant = constant + colour
-    return constant, [(f, col) for f, col in terms if f is not None]
+        factors += _light(
+            P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing
+        )
+    return constant, list(zip(factors, colours, strict=True))
 
 
 def _cheap(lights, light_model, eye) -> bool:

@@ -220,6 +220,62 @@ def test_traced_records_take_the_general_path():
     np.testing.assert_allclose(np.asarray(traced), np.asarray(eager), rtol=1e-13, atol=1e-15)
 
 
+# --- the colours' split (shade_basis_soa, basis_colours) -----------------------------------
+
+
+def _split_lights():
+    """Lights whose ambient term is a constant (unattenuated, no spot) or scaled."""
+    plain = Light(position=(0.5, 1.0, 0.5, 1), ambient=(0.2, 0.1, 0.3))  # attenuation (1, 0, 0)
+    attenuated = Light(position=(-1.0, 0.5, 1.0, 1), ambient=(0.1, 0.3, 0.2),
+                       attenuation=(0.5, 0.2, 0.1))
+    spot = Light(position=(0.0, 2.0, 0.0, 1), ambient=(0.3, 0.3, 0.1),
+                 spot_direction=(0, -1, -1), spot_cutoff=60.0, spot_exponent=4.0)
+    directional = Light(position=(0, 1, 1, 0), ambient=(0.1, 0.1, 0.1), specular=BLACK)
+    return [plain, attenuated, spot, directional]
+
+
+@pytest.mark.parametrize("traced", [False, True])
+@pytest.mark.parametrize("orthographic", [False, True, "per point"])
+@pytest.mark.parametrize("clamp", [False, True])
+def test_basis_split_rebuilds_the_colour(traced, orthographic, clamp):
+    # constant + sum_t factors[t] colours[t] (clamped as GL clamps) is the colour shade
+    # gives, for every kind of term; basis_colours gives the split's constant and colours
+    # from the records alone, with the seed's orthographic rule moving an attenuated
+    # light's ambient term into the constant where it applies (per point: never).
+    rng = np.random.default_rng(7)
+    P, n = random_points(rng, 40)
+    columns = lambda a: tuple(a[:, j] for j in range(3))  # noqa: E731
+    ortho = np.arange(40) % 2 == 0 if orthographic == "per point" else orthographic
+    material = Material(emission=(0.05, 0.1, 0.0), ambient=(0.5, 0.4, 0.3),
+                        diffuse=(0.6, 0.7, 0.2), specular=(0.3, 0.3, 0.9), shininess=20.0)
+    model = LightModel(ambient=(0.2, 0.2, 0.2), local_viewer=True, clamp=clamp,
+                       orthographic_unattenuated=True)
+    lights = _split_lights()
+
+    def split(material, lights):
+        basis = invlight.shade_basis_soa(columns(P), columns(n), material, lights, model,
+                                         orthographic=ortho, channels=True)
+        colours = invlight.basis_colours(material, lights, model, orthographic=ortho,
+                                         dtype=jnp.float64)
+        return basis, colours
+
+    (constant, colours, factors, channels), (c0, cols0) = (
+        jax.jit(split) if traced else split)(material, lights)
+    expected = np.asarray(shade(P, n, material, lights, model, orthographic=np.reshape(ortho, (-1, 1))
+                                if orthographic == "per point" else ortho))
+    rebuilt = [invlight.basis_channel(constant[k], colours[:, k], factors, model)
+               for k in range(3)]
+    np.testing.assert_allclose(np.stack(rebuilt, 1), expected, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(np.stack(channels, 1), expected, rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(c0), np.asarray(constant))
+    np.testing.assert_array_equal(np.asarray(cols0), np.asarray(colours))
+    # Concrete records: each light's diffuse (and specular: not the directional one's),
+    # the ambient of the scaled ones: the spot's always, the attenuated one's unless the
+    # orthographic rule makes it unattenuated at every point.  Traced: every term.
+    expected_terms = 12 if traced else 8 + (orthographic is not True)
+    assert colours.shape == (expected_terms, 3)
+
+
 # --- derivatives -------------------------------------------------------------------------
 
 
