@@ -29,6 +29,7 @@ __all__ = [
     "covariance",
     "find_gauges",
     "information_criteria",
+    "gram_blocks",
     "value_gram",
 ]
 
@@ -133,12 +134,25 @@ def information_criteria(rss: float, m: int, n: int) -> tuple[float, float]:
     return fit + 2 * n, fit + n * math.log(m)
 
 
-@program(remember=4)
 def value_gram(residuals, values, problem, smoothing):
     """(JᵀJ, Jᵀr, r's three channels) of `residuals` (a Residuals) at `values`, with the
     spot's edge smoothed by `smoothing` (degrees; 0 is GL's exact edge):
-    `Residuals.gauss_newton`."""
-    return residuals.gauss_newton(values, problem, smoothing)
+    `Residuals.gauss_newton`, its blocks compiled (`gram_blocks`) and summed on the host
+    (JᵀJ and Jᵀr as NumPy arrays in the working precision, r as the program gives it)."""
+    Gs, gs, r = gram_blocks(residuals, values, problem, smoothing)
+    n = len(residuals.params)
+    dtype = np.asarray(values).dtype
+    G, g = np.zeros((n, n), dtype), np.zeros(n, dtype)
+    for idx, Gc, gc in zip(residuals.block_index(problem), Gs, gs):
+        G[np.ix_(idx, idx)] += np.asarray(Gc)
+        g[idx] += np.asarray(gc)
+    return G, g, r
+
+
+@program(remember=4)
+def gram_blocks(residuals, values, problem, smoothing):
+    """`Residuals.gauss_newton_blocks`: the one compiled function of a fit's products."""
+    return residuals.gauss_newton_blocks(values, problem, smoothing)
 
 
 def gauge_warning(g: Degeneracy, names, starts, held_now: bool = True) -> str:

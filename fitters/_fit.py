@@ -16,7 +16,7 @@ import numpy as np
 
 from invlight import InvlightError, Scene, gbuffers, load_images, load_scene
 
-from ._analysis import analyse, information_criteria, value_gram
+from ._analysis import analyse, gram_blocks, information_criteria
 from ._params import Parameter, all_groups, free_parameters, with_values
 from ._problem import LOSSES, Residuals, make_problem
 from ._programs import warm_up
@@ -155,13 +155,13 @@ def _prepare(settings: Settings, residuals, solving, analysed, solved) -> None:
     plan) and the solve's products."""
     n = len(residuals.params)
     for problem in analysed:
-        value_gram.prepare(residuals, np.zeros(n), problem, np.zeros(()))
+        gram_blocks.prepare(residuals, np.zeros(n), problem, np.zeros(()))
     if settings.solver in MINIMISERS:  # (their steps are optimistix's, of the cost)
         return
     prepare_steps(settings, Space(solving, np.zeros(n), tuple(range(n))))
     dtype = settings.jdtype
     for problem in solved:
-        value_gram.prepare(solving, np.zeros(n, dtype), problem, np.zeros((), dtype))
+        gram_blocks.prepare(solving, np.zeros(n, dtype), problem, np.zeros((), dtype))
 
 
 def _settings(

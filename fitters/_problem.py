@@ -362,7 +362,31 @@ class Residuals(Record):
     def gauss_newton(self, values, problem: Problem, spot_smoothing=None):
         """(JᵀJ, Jᵀr, r) at `values`, J the Jacobian of the residuals in the values, r as
         its three channels (K,) (`flat_residuals` makes the flat vector: interleaving it
-        here would cost a tenth of the evaluation).
+        here would cost a tenth of the evaluation): `gauss_newton_blocks` assembled.  The
+        fit assembles them on the host instead (`fitters._analysis.value_gram`)."""
+        n = len(self.params)
+        Gs, gs, r = self.gauss_newton_blocks(values, problem, spot_smoothing)
+        G, g = jnp.zeros((n, n), values.dtype), jnp.zeros(n, values.dtype)
+        for idx, Gc, gc in zip(self.block_index(problem), Gs, gs):
+            G = G.at[np.ix_(idx, idx)].add(Gc)
+            g = g.at[idx].add(gc)
+        return G, g, r
+
+    def block_index(self, problem: Problem) -> list[np.ndarray]:
+        """The parameters (indices) of each of `gauss_newton_blocks`' blocks, per chunk
+        per channel c those whose tangents reach c (a colour reaches only its own)."""
+        blocks = jacobian_blocks(self.params)
+        index = [
+            np.array([b[j] for b, channels in blocks for j in _reaching(channels, c)], np.intp)
+            for c in range(3)
+        ]
+        return index * len(problem.frames.chunks)
+
+    def gauss_newton_blocks(self, values, problem: Problem, spot_smoothing=None):
+        """(the blocks of JᵀJ, those of Jᵀr, r): per chunk per channel, the products of the
+        tangents of the parameters that reach it (`block_index`), which JᵀJ and Jᵀr sum
+        (each block a product of its own: scattering them into n x n arrays inside the
+        program would be a dozen more small kernels to compile).
 
         Only the shaded points are differentiated: the pixels in fragment mode, the
         vertices in vertex mode (often 5-10x fewer), whose tangents reach the pixels only
@@ -373,7 +397,6 @@ class Residuals(Record):
         Colours and the rest are differentiated as separate blocks (a colour's tangent
         never passes through the lighting terms).
         """
-        n = len(self.params)
         blocks = jacobian_blocks(self.params)
         points, point_tangents = _point_rows(self, values, problem, spot_smoothing, blocks)
         # The pixels: per chunk, per channel; r and its derivative a, elementwise.
@@ -386,8 +409,7 @@ class Residuals(Record):
             rc, ac = jax.jvp(post, (pred,), (jnp.ones_like(pred),))
             r.append(rc)
             a.append(ac)
-        G = jnp.zeros((n, n), values.dtype)
-        g = jnp.zeros(n, values.dtype)
+        Gs, gs = [], []
         start = 0
         for i, (chunk, pairs) in enumerate(zip(problem.frames.chunks, problem.pairs)):
             m = chunk.positions[0].shape[0]  # points
@@ -400,30 +422,23 @@ class Residuals(Record):
                     M = pairs.linear_gram(ak, problem.weight[start : start + k])
                 else:
                     M = pairs.gram(jnp.stack([x * x for x in ak], axis=1))
-            # Per channel, the tangents (n_c, m) of the parameters that reach it (a colour
-            # reaches only its own), one array each: one product each for G and g.
-            index, J = [], []
+            # Per channel, the tangents (n_c, m) of the parameters that reach it, one array
+            # each (in `block_index`'s order): one product each for G and g.
+            J = []
             for c in range(3):
-                here, rows = [], []
-                for (b, channels), t in zip(blocks, point_tangents):
-                    reach = _reaching(channels, c)
-                    if reach:
-                        here += [b[j] for j in reach]
-                        rows.append(t[i][c])
-                index.append(np.array(here))
+                rows = [t[i][c] for (_, channels), t in zip(blocks, point_tangents)
+                        if _reaching(channels, c)]  # fmt: skip
                 J.append(rows[0] if len(rows) == 1 else jnp.concatenate(rows))
-            if pairs is None:  # fragment: the points are the pixels
-                products = []
-                for c in range(3):
-                    A = J[c] * ak[c][None, :]
-                    products.append((A @ A.T, A @ (ak[c] * rk[c])))
-            else:
-                products = [(pairs.quadratic(M[:, c], Jc), Jc @ back[c]) for c, Jc in enumerate(J)]
-            for idx, (Gc, gc) in zip(index, products):
-                G = G.at[idx[:, None], idx[None, :]].add(Gc)
-                g = g.at[idx].add(gc)
+            for c, Jc in enumerate(J):
+                if pairs is None:  # fragment: the points are the pixels
+                    A = Jc * ak[c][None, :]
+                    Gc, gc = A @ A.T, A @ (ak[c] * rk[c])
+                else:
+                    Gc, gc = pairs.quadratic(M[:, c], Jc), Jc @ back[c]
+                Gs.append(Gc)
+                gs.append(gc)
             start += k
-        return G, g, tuple(r)
+        return Gs, gs, tuple(r)
 
 
 def _reaching(channels, c: int) -> list[int]:
@@ -455,7 +470,7 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
         if b is rest:
             tangents.append([list(t) for t in tangent])
             continue
-        reach = [jnp.array(_reaching(channels, c)) for c in range(3)]
+        reach = [_reaching(channels, c) for c in range(3)]
         block_rows = []
         for chunk, (constant, colours, factors, _) in zip(chunks, primal):
             colouring = lambda *r, chunk=chunk: _basis_colours(r, chunk)  # noqa: E731
@@ -463,9 +478,12 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
             size = chunk.positions[0].shape[0]
             rows = []
             for c in range(3):
-                d = dconstant[reach[c], c][:, None]
+                # The members reaching c by static indices (slices that fuse into the rows'
+                # computation; an index array is a gather, one small kernel to compile each).
+                pick = lambda x, c=c: jnp.stack([x[j] for j in reach[c]])[:, None]  # noqa: E731
+                d = pick(dconstant[:, c])
                 for t, f in enumerate(factors):
-                    d = d + f[None, :] * dcolours[reach[c], t, c][:, None]
+                    d = d + f[None, :] * pick(dcolours[:, t, c])
                 if model.clamp:  # the channel's slope in its sum: GL's clamp (1/2 on the edge)
                     channel = lambda k, c=c: basis_channel(k, colours[:, c], factors, model)  # noqa: E731
                     _, slope = jax.jvp(channel, (constant[c],), (jnp.ones_like(constant[c]),))
@@ -483,34 +501,33 @@ def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
     """(shade_basis(..., channels=True) of the chunk at `values`, and per channel the
     tangents (q, M) of the values `rest`), a block of points at a time: the loop carries
     plain arrays, each block differentiated inside it (not a loop differentiated, which
-    JAX traces twice to find which of its carries have tangents)."""
+    JAX traces twice to find which of its carries have tangents).  The loop writes one
+    array, the T factors, the 3 channels and their 3 q tangents as its rows: XLA:CPU
+    starts each carry of a loop as a copy of one shared zero array, and writes each in a
+    kernel of its own (every kernel ~15-20 ms to compile)."""
     size = chunk.positions[0].shape[0]
     block = min(size, POINT_BLOCK)
 
     def one(sub):
         shade = lambda *r: shade_basis(*r, sub, spot_smoothing, channels=True)  # noqa: E731
         (_, _, factors, channels), (_, _, _, dchannels) = _block_tangents(res, values, rest, shade)
-        return list(factors) + list(channels) + list(dchannels)
+        return jnp.concatenate([jnp.stack([*factors, *channels]), *dchannels])
 
     constant, colours = _basis_colours(records(res.scene, list(res.params), list(values)), chunk)
-    T = colours.shape[0]
+    T, q = colours.shape[0], len(rest)
     if size <= block:
         out = one(chunk)
     else:
 
         def body(i, out):
             at = jnp.minimum(i * block, size - block)
-            got = one(_slice(chunk, at, block))
-            return [
-                jax.lax.dynamic_update_slice_in_dim(o, g, at, o.ndim - 1) for o, g in zip(out, got)
-            ]
+            return jax.lax.dynamic_update_slice_in_dim(out, one(_slice(chunk, at, block)), at, 1)
 
-        q, dtype = len(rest), values.dtype
-        zero = [jnp.zeros(size, dtype) for _ in range(T + 3)] + [
-            jnp.zeros((q, size), dtype) for _ in range(3)
-        ]
+        zero = jnp.zeros((T + 3 + 3 * q, size), values.dtype)
         out = jax.lax.fori_loop(0, -(-size // block), body, zero)
-    return (constant, colours, tuple(out[:T]), tuple(out[T : T + 3])), out[T + 3 :]
+    factors, channels = tuple(out[:T]), tuple(out[T : T + 3])
+    dchannels = [out[T + 3 + c * q : T + 3 + (c + 1) * q] for c in range(3)]
+    return (constant, colours, factors, channels), dchannels
 
 
 def _basis_colours(records, chunk: Chunk):

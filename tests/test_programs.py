@@ -15,7 +15,7 @@ import pytest
 import data_synth
 import fitters
 import invlight
-from fitters._analysis import value_gram
+from fitters._analysis import gram_blocks, value_gram
 from fitters._programs import Program, _Kept
 
 
@@ -203,13 +203,18 @@ def test_the_products_loaded_equal_the_traced(cache):
         v = jnp.asarray([p.get(s.scene) for p in params])
         residuals = fitters.Residuals(s.scene, tuple(params))
         args = (residuals, v, problem, jnp.asarray(0.0))
-        traced = Program(value_gram.fn)(*args)
-        loaded = Program(value_gram.fn)(*args)
-        direct = jax.jit(residuals.gauss_newton)(v, problem, jnp.asarray(0.0))
-    assert len(list(cache.glob("value_gram-*.jaxexport"))) == 1
-    for a, b, c in zip(traced, loaded, direct):
+        traced = Program(gram_blocks.fn)(*args)
+        loaded = Program(gram_blocks.fn)(*args)
+        direct = jax.jit(residuals.gauss_newton_blocks)(v, problem, jnp.asarray(0.0))
+        # The fit's products: the blocks summed on the host, as gauss_newton sums them.
+        summed = value_gram(*args)
+        assembled = jax.jit(residuals.gauss_newton)(v, problem, jnp.asarray(0.0))
+    assert len(list(cache.glob("gram_blocks-*.jaxexport"))) == 1
+    for a, b, c in zip(*(jax.tree.leaves(x) for x in (traced, loaded, direct))):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
+    for a, b in zip(jax.tree.leaves(summed), jax.tree.leaves(assembled)):
+        np.testing.assert_array_equal(a, b)
     # A value that is not free is part of the program, so of its key.
     light = eqx.tree_at(lambda li: li.spot_exponent, s.scene.lights[0], 3.0)
     other = s.scene.replace(lights=(light, *s.scene.lights[1:]))
