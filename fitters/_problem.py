@@ -501,33 +501,34 @@ def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
     """(shade_basis(..., channels=True) of the chunk at `values`, and per channel the
     tangents (q, M) of the values `rest`), a block of points at a time: the loop carries
     plain arrays, each block differentiated inside it (not a loop differentiated, which
-    JAX traces twice to find which of its carries have tangents).  The loop writes one
-    array, the T factors, the 3 channels and their 3 q tangents as its rows: XLA:CPU
-    starts each carry of a loop as a copy of one shared zero array, and writes each in a
-    kernel of its own (every kernel ~15-20 ms to compile)."""
+    JAX traces twice to find which of its carries have tangents)."""
     size = chunk.positions[0].shape[0]
     block = min(size, POINT_BLOCK)
 
     def one(sub):
         shade = lambda *r: shade_basis(*r, sub, spot_smoothing, channels=True)  # noqa: E731
         (_, _, factors, channels), (_, _, _, dchannels) = _block_tangents(res, values, rest, shade)
-        return jnp.concatenate([jnp.stack([*factors, *channels]), *dchannels])
+        return list(factors) + list(channels) + list(dchannels)
 
     constant, colours = _basis_colours(records(res.scene, list(res.params), list(values)), chunk)
-    T, q = colours.shape[0], len(rest)
+    T = colours.shape[0]
     if size <= block:
         out = one(chunk)
     else:
 
         def body(i, out):
             at = jnp.minimum(i * block, size - block)
-            return jax.lax.dynamic_update_slice_in_dim(out, one(_slice(chunk, at, block)), at, 1)
+            got = one(_slice(chunk, at, block))
+            return [
+                jax.lax.dynamic_update_slice_in_dim(o, g, at, o.ndim - 1) for o, g in zip(out, got)
+            ]
 
-        zero = jnp.zeros((T + 3 + 3 * q, size), values.dtype)
+        q, dtype = len(rest), values.dtype
+        zero = [jnp.zeros(size, dtype) for _ in range(T + 3)] + [
+            jnp.zeros((q, size), dtype) for _ in range(3)
+        ]
         out = jax.lax.fori_loop(0, -(-size // block), body, zero)
-    factors, channels = tuple(out[:T]), tuple(out[T : T + 3])
-    dchannels = [out[T + 3 + c * q : T + 3 + (c + 1) * q] for c in range(3)]
-    return (constant, colours, factors, channels), dchannels
+    return (constant, colours, tuple(out[:T]), tuple(out[T : T + 3])), out[T + 3 :]
 
 
 def _basis_colours(records, chunk: Chunk):
