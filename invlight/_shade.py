@@ -208,10 +208,15 @@ def _scaled(light: Light, model: LightModel, orthographic) -> tuple[bool, bool]:
     """(attenuated, spotted): whether the light's attenuation, and its spot factor, may
     differ from 1 (are not concretely 1).  A light that is neither scales nothing: its
     ambient term is a constant."""
-    # The seed's rule: unattenuated in orthographic views (`orthographic` may be per point).
-    seed_rule = orthographic if model.orthographic_unattenuated else False
+    seed_rule = _seed_rule(model, orthographic)
     attenuated = not (seed_rule is True or _equals(light.attenuation, (1.0, 0.0, 0.0)))
     return attenuated, not _equals(light.spot_cutoff, 180)
+
+
+def _seed_rule(model: LightModel, orthographic):
+    """Where the seed's rule (unattenuated in orthographic views) applies: False, True or
+    per point (`orthographic` may be per point)."""
+    return orthographic if model.orthographic_unattenuated else False
 
 
 def basis_colours(material, lights, light_model=LightModel(), *, orthographic=False, dtype):
@@ -280,7 +285,7 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
     if attenuated:
         one = jnp.ones((), dtype)
         scale = _choose(is_directional, lambda: one, lambda: _attenuation(c(light.attenuation), d))
-        seed_rule = orthographic if model.orthographic_unattenuated else False
+        seed_rule = _seed_rule(model, orthographic)
         if seed_rule is not False:
             scale = jnp.where(seed_rule, 1, scale)
     if spotted:

@@ -261,8 +261,8 @@ def test_basis_split_rebuilds_the_colour(traced, orthographic, clamp):
 
     (constant, colours, factors, channels), (c0, cols0) = (
         jax.jit(split) if traced else split)(material, lights)
-    expected = np.asarray(shade(P, n, material, lights, model, orthographic=np.reshape(ortho, (-1, 1))
-                                if orthographic == "per point" else ortho))
+    per_point = np.reshape(ortho, (-1, 1)) if orthographic == "per point" else ortho
+    expected = np.asarray(shade(P, n, material, lights, model, orthographic=per_point))
     rebuilt = [invlight.basis_channel(constant[k], colours[:, k], factors, model)
                for k in range(3)]
     np.testing.assert_allclose(np.stack(rebuilt, 1), expected, rtol=1e-13, atol=1e-15)
