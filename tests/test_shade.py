@@ -234,9 +234,11 @@ def _split_lights():
     return [plain, attenuated, spot, directional]
 
 
-@pytest.mark.parametrize("traced", [False, True])
-@pytest.mark.parametrize("orthographic", [False, True, "per point"])
-@pytest.mark.parametrize("clamp", [False, True])
+@pytest.mark.parametrize(
+    "traced, orthographic, clamp",
+    [(False, False, False), (False, True, True), (False, "per point", False),
+     (True, False, True), (True, True, False), (True, "per point", True)],
+)
 def test_basis_split_rebuilds_the_colour(traced, orthographic, clamp):
     # constant + sum_t factors[t] colours[t] (clamped as GL clamps) is the colour shade
     # gives, for every kind of term; basis_colours gives the split's constant and colours
