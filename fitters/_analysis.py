@@ -139,6 +139,10 @@ def value_gram(residuals, values, problem, smoothing):
     spot's edge smoothed by `smoothing` (degrees; 0 is GL's exact edge):
     `Residuals.gauss_newton`, its blocks compiled (`gram_blocks`) and summed on the host
     (JᵀJ and Jᵀr as NumPy arrays in the working precision, r as the program gives it)."""
+    if not residuals.spotlit:
+        # The edge changes nothing: one input for every width, so that a kept result
+        # serves them all (a fit's start asks at 4 degrees, then at 0, at the same point).
+        smoothing = np.zeros_like(smoothing)
     Gs, gs, r = gram_blocks(residuals, values, problem, smoothing)
     n = len(residuals.params)
     dtype = np.asarray(values).dtype

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from invlight import (
+    NO_SPOT,
     Chunk,
     Frames,
     InvlightError,
@@ -347,6 +348,14 @@ class Residuals(Record):
             spot_smoothing=spot_smoothing,
             loss=self.loss,
             loss_scale=self.loss_scale,
+        )
+
+    @property
+    def spotlit(self) -> bool:
+        """Whether a spot cone's edge (so its smoothing) can matter: a cutoff is free, or
+        some light's is below 180."""
+        return any(p.field == "spot_cutoff" for p in self.params) or any(
+            float(np.asarray(li.spot_cutoff)) != NO_SPOT for li in self.scene.lights
         )
 
     def key(self) -> str:

@@ -14,8 +14,6 @@ import dataclasses
 
 import numpy as np
 
-from invlight import NO_SPOT
-
 from ._analysis import column_norms, find_gauges, gauge_warning, value_gram
 from ._params import COLOUR_FIELDS
 from ._problem import sum_of_squares
@@ -40,15 +38,7 @@ def start(scene, params, residuals, problem) -> Start:
     scene_values = np.array([p.get(scene) for p in params])
     u = np.array([p.to_unconstrained(x) for p, x in zip(params, scene_values)])
     v = values_of(params, u)
-    # On a smoothed cone edge (a free cutoff's derivative is 0 on GL's exact one; with a
-    # held cutoff too, it conditions the colours' start better where clipping leaves few
-    # pixels: tests/test_fit_extremes.py, saturated_ldr).  Without a spotlight the edge
-    # changes nothing: then 0, so that the colours' choice below finds the cost at v
-    # already computed (one evaluation of the products fewer).
-    spot = any(p.field == "spot_cutoff" for p in params) or any(
-        float(np.asarray(li.spot_cutoff)) != NO_SPOT for li in scene.lights
-    )
-    G, g, _ = value_gram(residuals, v, problem, np.asarray(SPOT_SCHEDULE[0] if spot else 0.0))
+    G, g, _ = value_gram(residuals, v, problem, np.asarray(SPOT_SCHEDULE[0]))
     G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
