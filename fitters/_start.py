@@ -38,7 +38,7 @@ def start(scene, params, residuals, problem) -> Start:
     scene_values = np.array([p.get(scene) for p in params])
     u = np.array([p.to_unconstrained(x) for p, x in zip(params, scene_values)])
     v = values_of(params, u)
-    G, g, _ = value_gram(residuals, v, problem, np.asarray(SPOT_SCHEDULE[0]))
+    G, g, r = value_gram(residuals, v, problem, np.asarray(SPOT_SCHEDULE[0]))
     G, g = np.asarray(G), np.asarray(g)
     names = [p.name for p in params]
     gauges = find_gauges(_in_u(G, params, u), names)
@@ -54,17 +54,17 @@ def start(scene, params, residuals, problem) -> Start:
             return out
 
         # Kept only where it lowers the cost: clamping and censoring make the model only
-        # piecewise linear in the colours.
+        # piecewise linear in the colours.  Its cost is on GL's exact edge, from the
+        # products (not a program of their own: compiling one cost more than evaluating
+        # them), which the solve's first step then finds computed; it is compared with
+        # the start's own, on the edge the Jacobian was taken on (the same edge without
+        # a spotlight: an evaluation of the start on the exact edge would serve only
+        # this comparison).
         u_try = np.array(u)
         v_try = best_colours(G, g, v, colours, params)
         u_try[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]
-
-        # The costs on GL's exact edge, from the products (not a program of their own:
-        # compiling one cost more than the two evaluations).
-        def rss(v):
-            return sum_of_squares(value_gram(residuals, v, problem, np.asarray(0.0))[2])
-
-        if rss(at(u_try)) < rss(at(u)):
+        tried = value_gram(residuals, at(u_try), problem, np.asarray(0.0))[2]
+        if sum_of_squares(tried) < sum_of_squares(r):
             u = u_try
     # (The colours' columns do not depend on the colours; the others' scales are still
     # close enough to condition the solve.)
