@@ -18,7 +18,7 @@ from invlight import InvlightError, Scene, gbuffers, load_images, load_scene
 
 from ._analysis import analyse, gram_blocks, information_criteria
 from ._params import Parameter, all_groups, free_parameters, with_values
-from ._problem import LOSSES, Residuals, make_problem
+from ._problem import LOSSES, Residuals, in_precision, make_problem
 from ._programs import warm_up
 from ._quality import Assessment, assess_problem
 from ._result import FitResult, Progress, Stats, Status
@@ -88,8 +88,11 @@ def fit(
 
         @functools.cache
         def problem(f, dtype):
-            """The problem on a fraction f of the pixels (`whole` is all of them)."""
-            if f == 1 and dtype == jnp.float64:
+            """The problem on a fraction f of the pixels (`whole` is all of them), built in
+            float64 and converted."""
+            if dtype != jnp.float64:
+                return in_precision(problem(f, jnp.float64), dtype)
+            if f == 1:
                 return whole
             return make_problem(
                 scene, images, gbufs, mode=mode, dtype=dtype, weights=weights, subsample=f

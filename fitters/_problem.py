@@ -26,7 +26,7 @@ from invlight import (
     shade_basis,
     shade_frames_soa,
 )
-from invlight.pytree import Record, field, replace
+from invlight.pytree import Record, field, is_array, replace
 
 from ._params import jacobian_blocks, records
 
@@ -36,6 +36,7 @@ __all__ = [
     "Residuals",
     "clips_at_one",
     "flat_residuals",
+    "in_precision",
     "make_problem",
     "per_view",
     "residuals",
@@ -178,6 +179,9 @@ def make_problem(
     subsample: float = 1.0,
     seed: int = 0,
 ) -> Problem:
+    """The problem of `scene`'s views: their covered pixels (a random fraction `subsample`
+    of them, by `seed`), built in float64 and converted to `dtype` (`in_precision`: one
+    problem of each precision, converted, equals one built in it)."""
     if len(images) != len(scene.views):
         raise InvlightError(f"images: {len(images)} given for {len(scene.views)} views")
     weights = [1.0] * len(scene.views) if weights is None else list(weights)
@@ -214,21 +218,37 @@ def make_problem(
         censored.append(seen >= 1.0 if clips_at_one(scene, i) else np.zeros(seen.shape, bool))
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
-    frames = prepare(scene, mode, dtype, gbufs, keep)
+    f64 = jnp.float64
+    frames = prepare(scene, mode, f64, gbufs, keep)
     root = np.sqrt(np.asarray(weights, np.float64))
     weight = np.repeat(root, [len(o) for o in observed])
     censored = np.concatenate(censored)
     pairs = _pairs(frames, weight, censored)
     problem = Problem(
         frames,
-        _host(np.concatenate(observed), dtype),
+        _host(np.concatenate(observed), f64),
         _host(censored, bool),
-        _host(weight, dtype),
-        [_host(w, dtype) for w in root],
+        _host(weight, f64),
+        [_host(w, f64) for w in root],
         pixels,
         pairs,
     )
+    if jax.dtypes.canonicalize_dtype(dtype) != jax.dtypes.canonicalize_dtype(f64):
+        return in_precision(problem, dtype)
     return on_device(problem)
+
+
+def in_precision(problem: Problem, dtype) -> Problem:
+    """`problem` with its floating arrays in `dtype` (how `make_problem` builds one in a
+    precision other than float64, and how a fit makes its float32 levels from the float64
+    ones it also needs, without building them again)."""
+    dtype = jax.dtypes.canonicalize_dtype(dtype)
+
+    def convert(x):
+        floating = is_array(x) and np.issubdtype(x.dtype, np.floating)
+        return np.asarray(x).astype(dtype) if floating else x
+
+    return on_device(jax.tree.map(convert, problem))
 
 
 def _host(x, dtype) -> np.ndarray:

@@ -80,3 +80,30 @@ def test_products_blocked_equal_unblocked(shading, monkeypatch):
         blocked = jax.jit(residuals.gauss_newton)(values, problem)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(blocked)):
         np.testing.assert_allclose(b, a, rtol=1e-13, atol=1e-13 * np.abs(a).max())
+
+
+@pytest.mark.parametrize("shading", ["fragment", "vertex"])
+def test_a_float32_problem_is_the_float64_one_rounded(shading):
+    # One build in float64, converted: a fit's float32 levels are the float64 problems it
+    # also needs, converted (fitters.in_precision), so the two must agree.
+    s = data_synth.make("vertex_gl", views=2, size=(28, 28), seed=1, shading=shading)
+    gbufs = invlight.gbuffers(s.scene)
+    with jax.enable_x64(True):
+        wide = fitters.make_problem(s.scene, s.images, gbufs, subsample=0.5)
+        narrow = fitters.make_problem(s.scene, s.images, gbufs, dtype=jnp.float32, subsample=0.5)
+    (a, tree_a), (b, tree_b) = jax.tree.flatten(wide), jax.tree.flatten(narrow)
+    assert tree_a == tree_b
+    floats = 0
+    for x, y in zip(a, b):
+        if not isinstance(x, jax.Array):
+            assert x == y
+            continue
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            floats += 1
+            assert x.dtype == np.float64 and y.dtype == np.float32
+            np.testing.assert_array_equal(x.astype(np.float32), y)
+        else:
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+    assert floats > 10
