@@ -180,8 +180,7 @@ def make_problem(
     seed: int = 0,
 ) -> Problem:
     """The problem of `scene`'s views: their covered pixels (a random fraction `subsample`
-    of them, by `seed`), built in float64 and converted to `dtype` (`in_precision`: one
-    problem of each precision, converted, equals one built in it)."""
+    of them, by `seed`), built in float64 and converted to `dtype` (`in_precision`)."""
     if len(images) != len(scene.views):
         raise InvlightError(f"images: {len(images)} given for {len(scene.views)} views")
     weights = [1.0] * len(scene.views) if weights is None else list(weights)

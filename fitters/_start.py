@@ -54,12 +54,10 @@ def start(scene, params, residuals, problem) -> Start:
             return out
 
         # Kept only where it lowers the cost: clamping and censoring make the model only
-        # piecewise linear in the colours.  Its cost is on GL's exact edge, from the
-        # products (not a program of their own: compiling one cost more than evaluating
-        # them), which the solve's first step then finds computed; it is compared with
-        # the start's own, on the edge the Jacobian was taken on (the same edge without
-        # a spotlight: an evaluation of the start on the exact edge would serve only
-        # this comparison).
+        # piecewise linear in the colours.  Its cost is taken on GL's exact edge (products
+        # the solve's first step then finds computed) and compared with the start's own,
+        # on the edge of the start's Jacobian (the start on the exact edge would be an
+        # evaluation for this comparison alone).
         u_try = np.array(u)
         v_try = best_colours(G, g, v, colours, params)
         u_try[colours] = [params[i].to_unconstrained(v_try[i]) for i in colours]

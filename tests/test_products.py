@@ -84,8 +84,9 @@ def test_products_blocked_equal_unblocked(shading, monkeypatch):
 
 @pytest.mark.parametrize("shading", ["fragment", "vertex"])
 def test_a_float32_problem_is_the_float64_one_rounded(shading):
-    # One build in float64, converted: a fit's float32 levels are the float64 problems it
-    # also needs, converted (fitters.in_precision), so the two must agree.
+    # make_problem builds in float64 and converts (fitters._problem.in_precision), and a
+    # fit makes its float32 levels by converting the float64 problems it also needs: one
+    # built in float32 must be the float64 one rounded, array by array.
     s = data_synth.make("vertex_gl", views=2, size=(28, 28), seed=1, shading=shading)
     gbufs = invlight.gbuffers(s.scene)
     with jax.enable_x64(True):
