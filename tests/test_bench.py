@@ -50,6 +50,7 @@ def _check_row(r):
         assert 0 < r["step_seconds"] <= r["solve_seconds"] <= r["seconds"]
 
 
+@pytest.mark.slow  # (~26 s of the default run)
 def test_rows_on_the_same_residual_and_the_outputs(tiny, tmp_path):
     """The default fit and the peers on one 32x32 view; results.json, .md and .png."""
     case, _ = tiny

@@ -161,6 +161,7 @@ def test_a_set_whose_worker_dies_twice_is_reported(cluster, tmp_path):
     assert isinstance(r, fitters.SetError) and r.status == "worker_died", r
 
 
+@pytest.mark.slow  # (~18 s of the default run)
 def test_ctrl_c_keeps_finished_fits_and_resume_does_the_rest(cluster, tmp_path):
     root = tmp_path / "sets"
     for i in range(6):  # each its own compiled code (~seconds): Ctrl-C comes mid-run

@@ -33,12 +33,13 @@ def _case(preset, shading, clipped=None, subsample=1.0, loss="linear"):
 CASES = [
     ("spot_sphere", "fragment", None, 1.0, "linear"),
     ("spot_sphere", "vertex", None, 1.0, "linear"),
-    ("spot_sphere", "vertex", None, 0.5, "huber"),
     ("spot_sphere", "vertex", 1.3, 1.0, "linear"),
-    ("vertex_gl", "vertex", 1.6, 1.0, "linear"),
     ("extremes", "fragment", 1.3, 1.0, "linear"),
     ("orthographic", "vertex", None, 1.0, "huber"),
-    # In the slow set (each ~10-15 s of the default run): clipping in fragment mode, cauchy.
+    # In the slow set (each ~10-15 s of the default run): clipping in fragment mode and
+    # in a clamped vertex scene, huber on a pixel subsample, cauchy.
+    pytest.param("spot_sphere", "vertex", None, 0.5, "huber", marks=pytest.mark.slow),
+    pytest.param("vertex_gl", "vertex", 1.6, 1.0, "linear", marks=pytest.mark.slow),
     pytest.param("spot_sphere", "fragment", 1.3, 1.0, "linear", marks=pytest.mark.slow),
     pytest.param("vertex_gl", "vertex", 1.6, 1.0, "cauchy", marks=pytest.mark.slow),
 ]

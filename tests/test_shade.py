@@ -351,9 +351,16 @@ def _extreme_setup(case, dtype):
     return P, n, material, light
 
 
-# float32 in the slow set: with both viewers it costs ~1 min of the default run's 10.
-@pytest.mark.parametrize("dtype", [pytest.param(np.float32, marks=pytest.mark.slow), np.float64])
-@pytest.mark.parametrize("local_viewer", [False, True])
+# In the default run: float64 with an infinite viewer; the rest (~35 s more) in the slow set.
+@pytest.mark.parametrize(
+    "dtype, local_viewer",
+    [
+        (np.float64, False),
+        pytest.param(np.float64, True, marks=pytest.mark.slow),
+        pytest.param(np.float32, False, marks=pytest.mark.slow),
+        pytest.param(np.float32, True, marks=pytest.mark.slow),
+    ],
+)
 def test_values_and_jacobians_finite_at_the_extremes(dtype, local_viewer):
     # Every case traced through the general path at once: the records of all cases are
     # stacked and vmapped, and jitted, so that each Jacobian mode compiles once (op by op,
