@@ -88,11 +88,13 @@ def fit(
 
         @functools.cache
         def problem(f, dtype):
-            """The problem on a fraction f of the pixels (`whole` is all of them), built in
-            float64 and converted."""
-            if dtype != jnp.float64:
+            """The problem on a fraction f of the pixels (`whole` is all of them).  The
+            float64 problems the fit needs anyway (the start's level, the whole one) are
+            converted to another precision rather than built again (`make_problem` would
+            build them in float64 and convert too); other levels are not kept in float64."""
+            if dtype != jnp.float64 and f in (1, settings.levels[0]):
                 return in_precision(problem(f, jnp.float64), dtype)
-            if f == 1:
+            if f == 1 and dtype == jnp.float64:
                 return whole
             return make_problem(
                 scene, images, gbufs, mode=mode, dtype=dtype, weights=weights, subsample=f
