@@ -171,9 +171,15 @@ def test_quick_plan_covers_every_solver_dtype_peer_and_mode(tmp_path):
     assert {kw.get("solver", "lm") for kw in fits} == set(plan.INVLIGHT_SOLVERS)
     assert {kw.get("dtype", "float64") for kw in fits} == {"float32", "float64"}
     assert any(kw.get("subsample") == plan.SCHEDULES[0] for kw in fits)
-    # The default fit in fragment shading, in process; in vertex shading, as a whole process.
+    # The default fit in process in both shadings (each mode's step cost), and in vertex
+    # shading as a whole process.
     timing = {"sweep", "repeats", "budget_s"}
-    assert any(fn.func is runs.run_invlight and fn.keywords.keys() <= timing for fn in always)
+    defaults = [
+        fn.args[0].describe["mode"]
+        for fn in always
+        if fn.func is runs.run_invlight and fn.keywords.keys() <= timing
+    ]
+    assert sorted(defaults) == ["fragment", "vertex"]
     jacs = {fn.keywords["jac"] for fn in always if fn.func is runs.run_scipy}
     assert jacs == {"2-point", "jax"}
     assert any(fn.func is runs.adam_sweep for fn in always)

@@ -91,6 +91,11 @@ def plan(kind: str, cases: Cases, out=None) -> tuple[list[Job], dict]:
     if out is not None:
         views, size = PROCESS["quick" if quick else "full"]
         add(process.process_rows, out / "process", views, size, emits=True)
+    # The default fit in vertex shading, in process: the headline's step cost in that mode
+    # is its step over a forward evaluation timed in the same process (the whole-process
+    # rows' steps run in processes of their own).
+    vertex = cases.get(v, s, free="no-cutoff", mode="vertex")
+    add(inv, vertex, sweep="mode")
     for solver in ("bfgs", "dogleg", "gn", "adam"):
         add(inv, fixed, solver=solver, **limit(solver))
     rates = ADAM_RATES[2:]
@@ -125,9 +130,7 @@ def plan(kind: str, cases: Cases, out=None) -> tuple[list[Job], dict]:
     for tol in TOLERANCES:
         for dtype in ("float64", "float32"):
             add(inv, fixed, dtype=dtype, rtol=tol, atol=tol * 1e-4, sweep="tolerance")
-    vertex = cases.get(v, s, free="no-cutoff", mode="vertex")
-    for dtype in ("float64", "float32"):
-        add(inv, vertex, dtype=dtype, sweep="mode")
+    add(inv, vertex, dtype="float32", sweep="mode")
     add(sci, vertex, jac="2-point", sweep="mode")
     add(sci, vertex, jac="jax", sweep="mode")
     noisy = cases.get(v, s, free="no-cutoff", noise=NOISE)
