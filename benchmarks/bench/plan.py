@@ -78,8 +78,8 @@ def plan(kind: str, cases: Cases, out=None) -> tuple[list[Job], dict]:
         return jobs, ref
 
     # The comparison, one free set: the default fit (lm, float64, no other option) and
-    # float32, both scipy peers, the whole-process rows (vertex shading: the default fit's
-    # step cost in that mode too), every other solver, Adam, coarse to fine.
+    # float32, both scipy peers, the whole-process rows (vertex shading), the default fit
+    # in vertex shading, every other solver, Adam, coarse to fine.
     # The headline's rows (the default fit, the fastest preset, both scipy peers) are
     # medians of more runs: in quick mode the run budget left the default fit two, and
     # one slow run moved its ratio by a quarter.
