@@ -455,7 +455,31 @@ def _shade_points(
     constant, scaled = _terms(
         P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing
     )
-    return _channels(constant, scaled, light_model, shape)
+    if _cheap(lights, light_model, E) or not any(jnp.ndim(f) for f, _ in scaled):
+        return _channels(constant, scaled, light_model, shape)
+    return _looped_channels(constant, scaled, light_model, shape, dtype)
+
+
+def _looped_channels(constant, scaled, light_model: LightModel, shape, dtype):
+    """`_channels`, one channel per iteration of a loop.  XLA:CPU copies a chain of cheap
+    operations that several fusions use into each of them: the three channels side by
+    side computed the lighting's cheap terms (the attenuation, the spot's cone, n . VP)
+    once in each channel's fusion; a loop's body reads the factors, computed once (10^6
+    points, one spotlight, local viewer: float32 62 -> 42 ms, float64 183 -> 144 ms, the
+    values bitwise equal).  Not for `shade_basis_soa`'s channels: the fit's products
+    linearise them, and JAX traces a loop's derivative twice (0.1 s more lowering, the
+    products no faster)."""
+    factors = [jnp.broadcast_to(f, shape) for f, _ in scaled]
+    table = jnp.stack([jnp.asarray(col, dtype) for _, col in scaled], axis=1)  # (3, T)
+    constant = jnp.asarray(constant, dtype)
+
+    def channel(k, out):
+        colours = [table[k, t] for t in range(len(factors))]
+        value = basis_channel(constant[k], colours, factors, light_model)
+        return jax.lax.dynamic_update_index_in_dim(out, value, k, 0)
+
+    out = jax.lax.fori_loop(0, 3, channel, jnp.zeros((3, *shape), dtype))
+    return out[0], out[1], out[2]
 
 
 def _channels(constant, scaled, light_model: LightModel, shape):
