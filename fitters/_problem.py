@@ -218,7 +218,7 @@ def make_problem(
     if sum(len(o) for o in observed) == 0:
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     f64 = jnp.float64
-    frames = prepare(scene, mode, f64, gbufs, keep)
+    frames = prepare(scene, mode, f64, gbufs, keep, device=False)  # (put with the rest)
     root = np.sqrt(np.asarray(weights, np.float64))
     weight = np.repeat(root, [len(o) for o in observed])
     censored = np.concatenate(censored)

@@ -179,11 +179,14 @@ def _points(scene, view, gb: GBuffer, mode: str, keep, rigid: bool):
     return P, n, E, corners, weights
 
 
-def prepare(scene, mode: str | None = None, dtype=jnp.float32, gbufs=None, keep=None) -> Frames:
+def prepare(
+    scene, mode: str | None = None, dtype=jnp.float32, gbufs=None, keep=None, *, device=True
+) -> Frames:
     """The shading inputs of every view of `scene` in `mode` (default: the scene's).
 
     `keep`, one boolean mask per view over its covered pixels, shades only those (pixel
-    subsampling for fitters)."""
+    subsampling for fitters).  `device=False` leaves the arrays in NumPy, for a caller
+    that adds its own and puts them all with one `on_device` (or converts them first)."""
     mode = scene.shading if mode is None else mode
     if mode not in SHADINGS:
         raise ValueError(f"`mode` must be one of {SHADINGS}; got {mode!r}")
@@ -198,7 +201,8 @@ def prepare(scene, mode: str | None = None, dtype=jnp.float32, gbufs=None, keep=
         else:
             groups.append([i])
     chunks = [_chunk(scene, [(i, gbufs[i], keep[i]) for i in g], mode, dtype) for g in groups]
-    return on_device(Frames(chunks, tuple(int(k.sum()) for k in keep)))
+    frames = Frames(chunks, tuple(int(k.sum()) for k in keep))
+    return on_device(frames) if device else frames
 
 
 def on_device(tree):
