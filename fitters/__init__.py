@@ -9,7 +9,6 @@ from ._analysis import information_criteria as information_criteria
 from ._fit import QUALITIES as QUALITIES
 from ._fit import TOLERANCES as TOLERANCES
 from ._fit import fit as fit
-from ._fit import prepare_fit as prepare_fit
 from ._many import SetError as SetError
 from ._many import SetFit as SetFit
 from ._many import completed as completed

@@ -8,7 +8,6 @@ the analysis (`_analysis`) and the result (`_result`).  docs/fitting.md tells th
 from __future__ import annotations
 
 import functools
-import inspect
 import time
 
 import jax
@@ -27,7 +26,7 @@ from ._solve import SPOT_SCHEDULE, Settings, Space, plan, prepare_steps, solve
 from ._solvers import MINIMISERS, SOLVERS
 from ._start import start
 
-__all__ = ["QUALITIES", "TOLERANCES", "fit", "prepare_fit"]
+__all__ = ["QUALITIES", "TOLERANCES", "fit"]
 
 # (rtol, atol) by working precision: the defaults.
 TOLERANCES = {"float64": (1e-10, 1e-14), "float32": (1e-6, 1e-9)}
@@ -72,11 +71,17 @@ def fit(
     """
     t0 = time.perf_counter()
     scene = scene if isinstance(scene, Scene) else load_scene(scene)
+    images = load_images(scene) if images is None else images
     settings = _settings(
         solver, dtype, max_steps, rtol, atol, loss, loss_scale, learning_rate, subsample
     )
-    groups, params, residuals, solving = _setup(scene, free, hold, settings)
-    images = load_images(scene) if images is None else images  # (while the steps compile)
+    auto = free == "auto" or free == ["auto"]
+    groups = all_groups(scene) if auto else list(scene.free if free is None else free)
+    if not groups:
+        raise InvlightError("free: no parameter is free; name some with --free or in scene.json")
+    params = free_parameters(scene, groups, hold)
+    if not params:
+        raise InvlightError("free: every free parameter is held; nothing to fit")
     with jax.enable_x64(True):  # the start and the analysis are float64
         gbufs = gbuffers(scene) if gbufs is None else gbufs
         whole = make_problem(scene, images, gbufs, mode=mode, dtype=jnp.float64, weights=weights)
@@ -95,7 +100,14 @@ def fit(
                 scene, images, gbufs, mode=mode, dtype=dtype, weights=weights, subsample=f
             )
 
+        residuals = Residuals(scene, tuple(params))
         spot = any(p.field == "spot_cutoff" for p in params)
+        linear = settings.loss == "linear"  # (then the solve's residuals are the analysis')
+        solving = (
+            residuals
+            if linear
+            else Residuals(scene, tuple(params), settings.loss, settings.loss_scale)
+        )
         first = problem(settings.levels[0], jnp.float64)
         levels = [problem(f, settings.jdtype) for f in settings.levels]
         warm_up()  # (here: its import overlaps the programs, not the reading of the inputs)
@@ -142,56 +154,19 @@ def fit(
 
 
 def _prepare(settings: Settings, residuals, solving, analysed, solved) -> None:
-    """Trace a fit's products now and compile them side by side on worker threads (most of
-    a first fit's wait; the solver's steps are compiling since `_setup`): the start's and
-    the analysis' (float64; at hand for an interrupted fit) and the solve's."""
+    """Trace a fit's programs now and compile them side by side on worker threads (most
+    of a first fit's wait): the products of the start and the analysis (float64; at hand
+    for an interrupted fit), the solver's steps for every free scalar moving (the usual
+    plan) and the solve's products."""
     n = len(residuals.params)
     for problem in analysed:
         gram_blocks.prepare(residuals, np.zeros(n), problem, np.zeros(()))
     if settings.solver in MINIMISERS:  # (their steps are optimistix's, of the cost)
         return
+    prepare_steps(settings, Space(solving, np.zeros(n), tuple(range(n))))
     dtype = settings.jdtype
     for problem in solved:
         gram_blocks.prepare(solving, np.zeros(n, dtype), problem, np.zeros((), dtype))
-
-
-def _setup(scene: Scene, free, hold, settings: Settings):
-    """(the free groups, their parameters, the residuals of the analysis, those of the
-    solve) of a fit of `scene`, checked, and its solver's steps compiling on a worker
-    thread: they depend on these alone, so a first fit compiles them while it reads its
-    images and casts their G-buffers (one thread: a core was idle)."""
-    auto = free == "auto" or free == ["auto"]
-    groups = all_groups(scene) if auto else list(scene.free if free is None else free)
-    if not groups:
-        raise InvlightError("free: no parameter is free; name some with --free or in scene.json")
-    params = free_parameters(scene, groups, hold)
-    if not params:
-        raise InvlightError("free: every free parameter is held; nothing to fit")
-    residuals = Residuals(scene, tuple(params))
-    solving = (
-        residuals  # (a linear loss: the solve's residuals are the analysis')
-        if settings.loss == "linear"
-        else Residuals(scene, tuple(params), settings.loss, settings.loss_scale)
-    )
-    if settings.solver not in MINIMISERS:  # (their steps are optimistix's, of the cost)
-        n = len(params)
-        with jax.enable_x64(True):  # (as the fit calls them)
-            prepare_steps(settings, Space(solving, np.zeros(n), tuple(range(n))))
-    return groups, params, residuals, solving
-
-
-def prepare_fit(scene, **options) -> None:
-    """Start compiling what a `fit` of `scene` (a Scene or a path) with `options` (`fit`'s
-    keywords) needs before its images are read: its solver's steps, on a worker thread.
-    `fit` does this first itself; a caller that reads the images before calling `fit`
-    (the `invlight` command) calls this before reading them, and `fit` then finds the
-    steps compiled or compiling.  Bad options raise InvlightError as `fit` would."""
-    call = inspect.signature(fit).bind(scene, **options)
-    call.apply_defaults()
-    a = call.arguments
-    scene = scene if isinstance(scene, Scene) else load_scene(scene)
-    settings = _settings(*(a[k] for k in inspect.signature(_settings).parameters))
-    _setup(scene, a["free"], a["hold"], settings)
 
 
 def _settings(

@@ -523,13 +523,6 @@ def _fit(a) -> int:
     _compilation_cache(a)
     scene = load_scene(scene_path)
     _protect_inputs(a.out, scene, scene_path)
-    options = _fit_options(a)
-    free = a.free
-    if free == ["auto"]:
-        free = "auto"
-    elif free is not None:  # errors name the option, not the scene's `free`
-        free = list(check_free(free, len(scene.lights), "--free"))
-    fitters.prepare_fit(scene, free=free, **options)  # (compiles while the images are read)
     images = load_images(scene)
     if a.drop_views:
         scene, images = _drop_views(scene, images, a.drop_views)
@@ -540,6 +533,12 @@ def _fit(a) -> int:
 
     gbufs = gbuffers(scene)  # computed once: the camera checks and the fit share them
     _camera_checks(scene, images, gbufs)
+    options = _fit_options(a)
+    free = a.free
+    if free == ["auto"]:
+        free = "auto"
+    elif free is not None:  # errors name the option, not the scene's `free`
+        free = list(check_free(free, len(scene.lights), "--free"))
     progress = _FitProgress(a.progress or (not a.quiet and sys.stderr.isatty()), a.max_steps)
     with _CtrlC(), progress:
         result = fitters.fit(scene, images, gbufs=gbufs, free=free, callback=progress, **options)

@@ -64,14 +64,10 @@ def test_cutoff_from_five_degrees_off_in_vertex_mode():
     s = data_synth.make("spot_sphere", size=(40, 40), views=3, seed=3, shading="vertex")
     true_cutoff = truth(s, "lights.0.spot_cutoff")
     light = eqx.tree_at(lambda li: li.spot_cutoff, s.truth.lights[0], np.float64(true_cutoff + 5))
-    start = s.truth.replace(
-        lights=(light,),
-        material=s.scene.material,
-        free=("material.diffuse", "lights.0.spot_cutoff"),
-    )
-    start = start.replace(
-        material=eqx.tree_at(lambda m: m.diffuse, s.truth.material, s.scene.material.diffuse)
-    )
+    start = s.truth.replace(lights=(light,), material=s.scene.material,
+                            free=("material.diffuse", "lights.0.spot_cutoff"))
+    start = start.replace(material=eqx.tree_at(lambda m: m.diffuse, s.truth.material,
+                                               s.scene.material.diffuse))
     result = fitters.fit(start, list(s.images))
     assert result.converged
     cut = next(p for p in result.parameters if p["name"] == "lights.0.spot_cutoff")
@@ -152,25 +148,6 @@ def test_bad_options_raise_clear_errors(spot):
         fitters.fit(spot.scene, list(spot.images)[:1])
 
 
-def test_prepare_fit_compiles_the_steps_before_any_image_is_read(spot):
-    from fitters._solve import _advance
-
-    before = set(_advance._compiled)
-    # Its scene's images are in memory only (no files): prepare_fit reads none.
-    fitters.prepare_fit(spot.scene, dtype="float32", rtol=1e-5, max_steps=50)
-    new = set(_advance._compiled) - before
-    assert new and all(_advance._compiled[k].future is not None for k in new)  # (a stage each)
-    result = fitters.fit(spot.scene, list(spot.images), dtype="float32", rtol=1e-5, max_steps=50)
-    assert result.converged
-    assert set(_advance._compiled) - before == new  # the fit's step is the prepared one
-    with pytest.raises(InvlightError, match="solver"):
-        fitters.prepare_fit(spot.scene, solver="newton")
-    with pytest.raises(InvlightError, match="free"):
-        fitters.prepare_fit(spot.scene, free=[])
-    with pytest.raises(TypeError):
-        fitters.prepare_fit(spot.scene, colour="red")
-
-
 @pytest.mark.slow  # six fits; run by .ci/run's second step (pytest -m slow)
 def test_model_selection_finds_the_terms_the_images_need():
     # A point light with k2 = 0 and no specular highlight in truth: BIC keeps k1 and the
@@ -181,17 +158,13 @@ def test_model_selection_finds_the_terms_the_images_need():
     light = s.truth.lights[0]
     k = np.array(light.attenuation, np.float64)
     k[2] = 0.0
-    no_k2 = s.truth.replace(
-        lights=(eqx.tree_at(lambda li: li.attenuation, light, k), *s.truth.lights[1:])
-    )
+    no_k2 = s.truth.replace(lights=(eqx.tree_at(lambda li: li.attenuation, light, k),
+                                    *s.truth.lights[1:]))
     for truth_scene, k2_needed in [(s.truth, True), (no_k2, False)]:
         images = render(truth_scene, dtype=np.float64)
         start = s.scene.replace(free=("material.diffuse", "lights.0.attenuation"))
-        start = start.replace(
-            material=eqx.tree_at(
-                lambda m: m.diffuse, truth_scene.material, s.scene.material.diffuse
-            )
-        )
+        start = start.replace(material=eqx.tree_at(lambda m: m.diffuse, truth_scene.material,
+                                                   s.scene.material.diffuse))
         rows = {r["term"]: r for r in fitters.select_terms(start, images)}
         assert rows["k1"]["supported"]
         assert rows["k2"]["supported"] == k2_needed, rows["k2"]
