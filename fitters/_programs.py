@@ -56,17 +56,19 @@ class Program:
     the program's inputs; it returns a pytree of plain containers (tuples, lists) of
     arrays.  Calls with the structure of an earlier call run its compiled program.
 
-    `remember`: how many of the latest results to keep, each returned again for a call
+    `small`: a program of small arrays, compiled with `_SMALL`'s options (its compile, not
+    its runs, is what costs).  `remember`: how many of the latest results to keep, each returned again for a call
     with the same program and the same inputs (device arrays: the same objects; NumPy
     arrays and scalars: equal values, dtypes and shapes).  A fit evaluates its products
     twice at several points (the start's colours and the first step; the last step and the
     analysis): the program is a pure function, so the kept result is the one it would
     compute."""
 
-    def __init__(self, fn, remember: int = 0):
+    def __init__(self, fn, remember: int = 0, small: bool = False):
         self.fn = fn
         self.name = fn.__name__
         self.remember = remember
+        self.small = small
         self._compiled: OrderedDict = OrderedDict()  # key -> _Entry, the 64 newest
         self._recent: OrderedDict = OrderedDict()  # call structure -> (residuals, entry), 8
         self._results: list = []  # (compiled, leaves, result), the `remember` newest last
@@ -107,11 +109,11 @@ class Program:
             kept = entry.kept
             if kept is not None and kept.exists():
                 x64 = jax.config.jax_enable_x64
-                job = functools.partial(_load, kept, entry.exported, leaves, x64)
+                job = functools.partial(_load, kept, entry.exported, leaves, x64, self.small)
             else:
                 # Lowered here: JAX's settings (x64) are the calling thread's.
                 lowered = jax.jit(entry.exported.call).lower(*leaves)
-                job = functools.partial(_compile, lowered, kept)
+                job = functools.partial(_compile, lowered, kept, self.small)
             with self._lock:
                 if entry.future is None:
                     entry.future = _COMPILER.submit(job)
@@ -170,6 +172,7 @@ class Program:
         s_leaves, s_treedef = jax.tree.flatten(static, is_leaf=lambda x: x is None)
         parts = (
             self.name,
+            f"small {self.small}",  # (its executable's compile options)
             _environment(),
             f"x64 {jax.config.jax_enable_x64}",
             residuals.key(),
@@ -258,11 +261,19 @@ def _count_hit(event: str, **_) -> None:
 jax.monitoring.register_event_listener(_count_hit)
 
 
-def _compile(lowered, kept: Path | None):
-    """`lowered` compiled, and its executable kept at `kept` (not when None, nor when JAX's
-    cache gave it)."""
+# XLA:CPU's options for a program of small arrays (`program(small=True)`: the solver's
+# step), whose compile costs far more than its runs: without the fusion emitters and
+# LLVM's optimisations the step (14 unknowns) compiles in 0.25-0.27 s against 0.73-0.76
+# s and runs as fast (0.7-0.8 ms).  A first fit compiles it beside its products.
+_SMALL = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 0}
+
+
+def _compile(lowered, kept: Path | None, small: bool = False):
+    """`lowered` compiled (with `_SMALL`'s options on the CPU when `small`), and its
+    executable kept at `kept` (not when None, nor when JAX's cache gave it)."""
     before = getattr(_hits, "count", 0)
-    compiled = lowered.compile()
+    cpu = jax.default_backend() == "cpu"
+    compiled = lowered.compile(compiler_options=_SMALL) if small and cpu else lowered.compile()
     if kept is not None and getattr(_hits, "count", 0) == before:
         try:
             _keep(kept, serialize_executable.serialize(compiled)[0])
@@ -271,7 +282,7 @@ def _compile(lowered, kept: Path | None):
     return compiled
 
 
-def _load(kept: Path, exported, leaves, x64: bool):
+def _load(kept: Path, exported, leaves, x64: bool, small: bool = False):
     """The executable kept at `kept` of `exported`'s program for `leaves` (checked at its
     first call: `_Kept`); an unreadable one is removed and the program lowered (with x64
     as the caller had it) and compiled anew (one warning)."""
@@ -279,17 +290,17 @@ def _load(kept: Path, exported, leaves, x64: bool):
         compiled = serialize_executable.deserialize_and_load(
             kept.read_bytes(), jax.tree.structure((tuple(leaves), {})), exported.out_tree
         )
-        return _Kept(compiled, kept, exported, x64)
+        return _Kept(compiled, kept, exported, x64, small)
     except Exception as e:  # noqa: BLE001 - any unreadable entry is compiled anew
         _unreadable(kept, e)
-    return _compile_anew(exported, leaves, x64, kept)
+    return _compile_anew(exported, leaves, x64, kept, small)
 
 
-def _compile_anew(exported, leaves, x64: bool, kept: Path):
+def _compile_anew(exported, leaves, x64: bool, kept: Path, small: bool = False):
     """`exported`'s program for `leaves`, lowered with x64 as its caller had it (this may
     be another thread) and compiled: what replaces a kept executable that is unusable."""
     with jax.enable_x64(x64):
-        return _compile(jax.jit(exported.call).lower(*leaves), kept)
+        return _compile(jax.jit(exported.call).lower(*leaves), kept, small)
 
 
 def _unreadable(kept: Path, e: Exception) -> None:
@@ -302,8 +313,9 @@ class _Kept:
     there is removed and its program compiled anew (one warning), so that a bad file costs
     a compile, never a fit."""
 
-    def __init__(self, compiled, kept: Path, exported, x64: bool):
+    def __init__(self, compiled, kept: Path, exported, x64: bool, small: bool = False):
         self.compiled, self.kept, self.exported, self.x64 = compiled, kept, exported, x64
+        self.small = small
         self.checked = False
 
     def __call__(self, *leaves):
@@ -314,7 +326,7 @@ class _Kept:
             out = jax.block_until_ready(self.compiled(*leaves))
         except jax.errors.JaxRuntimeError as e:
             _unreadable(self.kept, e)
-            self.compiled = _compile_anew(self.exported, leaves, self.x64, self.kept)
+            self.compiled = _compile_anew(self.exported, leaves, self.x64, self.kept, self.small)
             out = self.compiled(*leaves)
         self.checked = True
         return out
@@ -327,11 +339,12 @@ def _put(cache: OrderedDict, key, value, size: int = 64) -> None:
         cache.popitem(last=False)
 
 
-def program(fn=None, *, remember: int = 0):
-    """The decorator: `fn` as a `Program` (`@program`, or `@program(remember=k)`)."""
+def program(fn=None, *, remember: int = 0, small: bool = False):
+    """The decorator: `fn` as a `Program` (`@program`, or `@program(remember=k)`; `small`:
+    compiled for a quick compile, `_SMALL`)."""
     if fn is None:
-        return functools.partial(Program, remember=remember)
-    return Program(fn, remember)
+        return functools.partial(Program, remember=remember, small=small)
+    return Program(fn, remember, small)
 
 
 def _same(a: list, b: list) -> bool:

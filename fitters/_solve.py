@@ -300,7 +300,7 @@ def _first_state(solver: LeastSquares, y):
     return _flat(solver.form().init(y), y.dtype)
 
 
-@program
+@program(small=True)
 def _advance(solver: LeastSquares, state, f, grad, hessian, fresh):
     """The step after the products (f, grad, hessian) at the trial point of `state` (the
     arrays of a state, as `_advance` gives them), or, where `fresh`, of the state before

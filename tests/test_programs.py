@@ -132,6 +132,37 @@ def test_a_fresh_compile_is_kept_and_another_program_runs_it(cache, capfd):
     assert len(traces) == 1 and "warning" not in capfd.readouterr().err
 
 
+@pytest.mark.parametrize("name", ["lm", "dogleg"])
+def test_the_small_step_computes_what_the_usual_compile_does(cache, name):
+    # The solver's step is compiled for a quick compile (`small`: XLA:CPU's options); its
+    # steps from one state, and from its kept executable, are those of the usual compile.
+    from fitters._solve import _advance, _blank_state
+    from fitters._solvers import make_solver
+
+    assert _advance.small
+    solver, n = make_solver(name, 1e-10, 1e-14), 5
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(3 * n, n))
+    hessian, grad = A.T @ A, rng.normal(size=n)
+    args = (_blank_state(solver, n, np.float64), np.asarray(0.7), grad, hessian, np.asarray(True))
+    plain = Program(_advance.fn)  # (another key: its executable is not the small one's)
+    want = plain(solver, *args)
+    again = Program(_advance.fn, small=True)
+    for got in (_advance(solver, *args), again(solver, *args)):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
+    assert isinstance(again.prepare(solver, *args)[1].result(), _Kept)  # (read back)
+    assert len(list(cache.glob("_advance-*.xla"))) == 2  # the plain compile's and the small
+    # The next step, from the state the first gave.
+    state = list(want[0])
+    nxt = [
+        p(solver, state, np.asarray(0.5), grad, hessian, np.asarray(False))
+        for p in (plain, _advance)
+    ]
+    for a, b in zip(*(jax.tree.leaves(x) for x in nxt)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
+
+
 def test_an_unreadable_executable_costs_a_compile(cache, capfd):
     traces, fn = _counting()
     x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
