@@ -57,12 +57,12 @@ class Program:
     arrays.  Calls with the structure of an earlier call run its compiled program.
 
     `small`: a program of small arrays, compiled with `_SMALL`'s options (its compile, not
-    its runs, is what costs).  `remember`: how many of the latest results to keep, each returned again for a call
-    with the same program and the same inputs (device arrays: the same objects; NumPy
-    arrays and scalars: equal values, dtypes and shapes).  A fit evaluates its products
-    twice at several points (the start's colours and the first step; the last step and the
-    analysis): the program is a pure function, so the kept result is the one it would
-    compute."""
+    its runs, is what costs).  `remember`: how many of the latest results to keep, each
+    returned again for a call with the same program and the same inputs (device arrays:
+    the same objects; NumPy arrays and scalars: equal values, dtypes and shapes).  A fit
+    evaluates its products twice at several points (the start's colours and the first
+    step; the last step and the analysis): the program is a pure function, so the kept
+    result is the one it would compute."""
 
     def __init__(self, fn, remember: int = 0, small: bool = False):
         self.fn = fn
@@ -272,8 +272,13 @@ def _compile(lowered, kept: Path | None, small: bool = False):
     """`lowered` compiled (with `_SMALL`'s options on the CPU when `small`), and its
     executable kept at `kept` (not when None, nor when JAX's cache gave it)."""
     before = getattr(_hits, "count", 0)
-    cpu = jax.default_backend() == "cpu"
-    compiled = lowered.compile(compiler_options=_SMALL) if small and cpu else lowered.compile()
+    compiled = None
+    if small and jax.default_backend() == "cpu":
+        try:
+            compiled = lowered.compile(compiler_options=_SMALL)
+        except jax.errors.JaxRuntimeError:  # (an XLA without these options: "No such ...")
+            pass
+    compiled = lowered.compile() if compiled is None else compiled
     if kept is not None and getattr(_hits, "count", 0) == before:
         try:
             _keep(kept, serialize_executable.serialize(compiled)[0])
