@@ -163,6 +163,15 @@ def test_the_small_step_computes_what_the_usual_compile_does(cache, name):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
 
 
+def test_a_small_program_compiles_where_xla_lacks_its_options(cache_off, monkeypatch):
+    import fitters._programs as programs
+
+    monkeypatch.setattr(programs, "_SMALL", {"xla_no_such_option": False})  # (an older XLA)
+    _, fn = _counting()
+    x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
+    assert float(Program(fn, small=True)(Static(2.0), x, pair)) == 26.0
+
+
 def test_an_unreadable_executable_costs_a_compile(cache, capfd):
     traces, fn = _counting()
     x, pair = jnp.arange(5.0), (jnp.asarray(2.0), jnp.asarray(3.0))
