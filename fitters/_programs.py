@@ -263,7 +263,7 @@ jax.monitoring.register_event_listener(_count_hit)
 
 # XLA:CPU's options for a program of small arrays (`program(small=True)`: the solver's
 # step), whose compile costs far more than its runs: without the fusion emitters and
-# LLVM's optimisations the step (14 unknowns) compiles in 0.25-0.27 s against 0.73-0.76
+# LLVM's optimisations the step (14 unknowns) compiles in 0.25-0.36 s against 0.73-0.94
 # s and runs as fast (0.7-0.8 ms).  A first fit compiles it beside its products.
 _SMALL = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 0}
 

@@ -139,16 +139,16 @@ def test_the_small_step_computes_what_the_usual_compile_does(cache, name):
     from fitters._solve import _advance, _blank_state
     from fitters._solvers import make_solver
 
-    assert _advance.small
-    solver, n = make_solver(name, 1e-10, 1e-14), 5
+    assert _advance.small  # (the fit's step; this test's own programs below)
+    solver, n = make_solver(name, 1.5e-9, 1e-13), 5
     rng = np.random.default_rng(0)
     A = rng.normal(size=(3 * n, n))
     hessian, grad = A.T @ A, rng.normal(size=n)
     args = (_blank_state(solver, n, np.float64), np.asarray(0.7), grad, hessian, np.asarray(True))
     plain = Program(_advance.fn)  # (another key: its executable is not the small one's)
     want = plain(solver, *args)
-    again = Program(_advance.fn, small=True)
-    for got in (_advance(solver, *args), again(solver, *args)):
+    small, again = Program(_advance.fn, small=True), Program(_advance.fn, small=True)
+    for got in (small(solver, *args), again(solver, *args)):  # compiled, then read back
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
     assert isinstance(again.prepare(solver, *args)[1].result(), _Kept)  # (read back)
@@ -156,8 +156,7 @@ def test_the_small_step_computes_what_the_usual_compile_does(cache, name):
     # The next step, from the state the first gave.
     state = list(want[0])
     nxt = [
-        p(solver, state, np.asarray(0.5), grad, hessian, np.asarray(False))
-        for p in (plain, _advance)
+        p(solver, state, np.asarray(0.5), grad, hessian, np.asarray(False)) for p in (plain, small)
     ]
     for a, b in zip(*(jax.tree.leaves(x) for x in nxt)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-300)
