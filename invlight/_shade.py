@@ -314,7 +314,8 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
 BLOCK = 2048  # points per block of the blocked evaluation (see `shade_soa`)
 # `shade_soa`'s points per block from PARALLEL_POINTS points on: XLA:CPU splits a fusion
 # of that many elements across its threads, one of BLOCK runs on one (10^6 points,
-# float32, one spotlight, 2 cores: 108-119 M point-lights/s against 89-95).  Below it
+# float32, one spotlight, 2 cores: 1.14-1.34x the throughput, in one run; README has
+# this machine's figures, which vary ~2x through a day).  Below it
 # large blocks lose (too few of them, and the overlapping last one costs more), and so
 # they do for `shade_basis_soa` under a fit's tangents (5 % slower at 380k points).
 PARALLEL_BLOCK = 65536
