@@ -272,13 +272,13 @@ def _compile(lowered, kept: Path | None, small: bool = False):
     """`lowered` compiled (with `_SMALL`'s options on the CPU when `small`), and its
     executable kept at `kept` (not when None, nor when JAX's cache gave it)."""
     before = getattr(_hits, "count", 0)
-    compiled = None
     if small and jax.default_backend() == "cpu":
         try:
             compiled = lowered.compile(compiler_options=_SMALL)
         except jax.errors.JaxRuntimeError:  # (an XLA without these options: "No such ...")
-            pass
-    compiled = lowered.compile() if compiled is None else compiled
+            compiled = lowered.compile()
+    else:
+        compiled = lowered.compile()
     if kept is not None and getattr(_hits, "count", 0) == before:
         try:
             _keep(kept, serialize_executable.serialize(compiled)[0])
