@@ -1,20 +1,89 @@
 """The mesh as invlight keeps it: vertex and face arrays, and trimesh only where needed.
 
-trimesh reads mesh files and casts rays (with embree); its import costs ~0.6 s with
-scipy's, so a Scene holds plain arrays and builds a trimesh.Trimesh only on first use: a
-fit whose mesh and G-buffers come from the cache (`invlight._cache`) never imports it.
+trimesh reads mesh files and casts rays (with embree); its import costs 1.0-1.6 s here,
+so a Scene holds plain arrays and builds a trimesh.Trimesh only on first use: a fit whose
+mesh and G-buffers come from the cache (`invlight._cache`) never imports it.  The
+`invlight` command imports it without the soft dependencies invlight never calls
+(`import_trimesh`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import importlib.abc
+import sys
+import threading
 
 import numpy as np
 
 from ._errors import InvlightError
 
-__all__ = ["Mesh"]
+__all__ = ["Mesh", "import_trimesh", "lean_imports"]
+
+# trimesh's soft dependencies that its import loads (each module imports them in a try and
+# defers the ImportError to the functions that need them: convex hulls, k-d trees, graphs,
+# voxels, curve fitting) and that invlight's uses of trimesh (reading meshes, their normals,
+# embree's ray casts) never call: ~0.5-0.8 s of its 1.0-1.6 s.  scipy.sparse stays: trimesh
+# computes vertex normals with it (and it brings scipy.linalg, whose LAPACK jaxlib uses).
+TRIMESH_UNUSED = (
+    "networkx",
+    "scipy.cluster",
+    "scipy.constants",
+    "scipy.fft",
+    "scipy.interpolate",
+    "scipy.ndimage",
+    "scipy.optimize",
+    "scipy.spatial",
+    "scipy.special",
+    "scipy.stats",
+)
+_lean = False
+
+
+def lean_imports() -> None:
+    """Import trimesh without `TRIMESH_UNUSED` from now on in this process: for the
+    `invlight` command, whose process runs invlight's code only.  (A library must not:
+    the user's own trimesh calls may need them.)"""
+    global _lean
+    _lean = True
+
+
+def import_trimesh():
+    """The trimesh module; imported without `TRIMESH_UNUSED` after `lean_imports` (when
+    nothing has imported it yet).  They import normally afterwards; only trimesh's
+    functions that need them fail, with their ImportError."""
+    if _lean and "trimesh" not in sys.modules:
+        with _hidden(TRIMESH_UNUSED):
+            import trimesh
+    import trimesh
+
+    return trimesh
+
+
+class _Hide(importlib.abc.MetaPathFinder):
+    """An import finder that makes `names` (and their submodules) fail to import, in the
+    thread that installed it only."""
+
+    def __init__(self, names):
+        self.names, self.thread = tuple(names), threading.get_ident()
+
+    def find_spec(self, name, path=None, target=None):
+        hidden = any(name == n or name.startswith(n + ".") for n in self.names)
+        if hidden and threading.get_ident() == self.thread:
+            raise ModuleNotFoundError(f"{name} is hidden while trimesh imports", name=name)
+        return None
+
+
+@contextlib.contextmanager
+def _hidden(names):
+    finder = _Hide(names)
+    sys.meta_path.insert(0, finder)
+    try:
+        yield
+    finally:
+        sys.meta_path.remove(finder)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -44,6 +113,4 @@ class Mesh:
     @functools.cached_property
     def trimesh(self):
         """The same mesh as a trimesh.Trimesh (built once: its ray caster is kept with it)."""
-        import trimesh
-
-        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+        return import_trimesh().Trimesh(self.vertices, self.faces, process=False)

@@ -32,7 +32,7 @@ from ._image import (
     read_image,
     write_atomically,
 )
-from ._mesh import Mesh
+from ._mesh import Mesh, import_trimesh
 from ._records import MAX_MAGNITUDE, Light, LightModel, Material
 
 if TYPE_CHECKING:
@@ -543,8 +543,7 @@ _ONE_FILE_FORMATS = (".ply", ".stl", ".obj", ".off", ".glb")
 
 
 def _read_mesh(r: _Reader, path: Path) -> trimesh.Trimesh:
-    import trimesh
-
+    trimesh = import_trimesh()
     try:
         loaded = trimesh.load_scene(str(path), process=False)
         return _single_mesh(loaded) or loaded.to_mesh()

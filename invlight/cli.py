@@ -783,7 +783,11 @@ def main(argv=None) -> int:
 def entry() -> None:
     """The `invlight` program: `main`, then straight out once its output is written.
     Interpreter teardown (JAX's and XLA's, about half a second) is work no one waits
-    for: every file is complete and closed, the streams are flushed."""
+    for: every file is complete and closed, the streams are flushed.  Its process runs
+    invlight's code only, so trimesh is imported without what invlight never calls."""
+    from ._mesh import lean_imports
+
+    lean_imports()
     code = main()
     sys.stdout.flush()
     sys.stderr.flush()
