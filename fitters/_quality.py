@@ -198,11 +198,16 @@ def _quantiles(x: np.ndarray, q) -> np.ndarray:
     return part[lo] + (hi - part[lo]) * (position - lo)
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median(x) (to its last bit or so): 3x faster, one partition (x finite)."""
+    return _quantiles(x, [0.5])[0]
+
+
 def _view_stats(r: np.ndarray, floor: float, pixel, width) -> dict:
     r = np.asarray(r, dtype=np.float64).reshape(-1, 3) if np.size(r) else np.zeros((0, 3))
     a = np.abs(r)
     nz = r[r != 0]
-    mad = _MAD * float(np.median(np.abs(nz - np.median(nz)))) if nz.size else 0.0
+    mad = _MAD * float(_median(np.abs(nz - _median(nz)))) if nz.size else 0.0
     local = None if pixel is None or len(r) == 0 else _local_sigma(r, pixel, int(width))
     measured = mad if local is None else local
     noise = max(floor, measured, ABSOLUTE_FLOOR)
@@ -375,29 +380,36 @@ def ssim(a, b, k: int = SSIM_WINDOW) -> float:
     skimage.metrics.structural_similarity(a, b, data_range=1, channel_axis=2) (Wang et
     al. 2004 with a uniform k x k window, sample covariances, the mean over the windows
     that lie inside the image, then over the channels)."""
-    # Channels first, each contiguous: the running sums then walk memory in order.
-    x = np.ascontiguousarray(np.moveaxis(np.asarray(a, np.float64), 2, 0))
-    y = np.ascontiguousarray(np.moveaxis(np.asarray(b, np.float64), 2, 0))
-    ux, uy, uxx, uyy, uxy = _window_sums(np.stack([x, y, x * x, y * y, x * y]), k) / k**2
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    height, width = a.shape[0] - k + 1, a.shape[1] - k + 1
+    # A channel at a time, each plane's sums in arrays that stay in cache (the five planes
+    # of all three channels at once: 1.7x slower, the same values).
+    rows, u = np.empty((height, a.shape[1])), np.empty((5, height, width))
     c1, c2 = 0.01**2, 0.03**2
     sample = k**2 / (k**2 - 1)
-    vx, vy, vxy = sample * (uxx - ux * ux), sample * (uyy - uy * uy), sample * (uxy - ux * uy)
-    s = (2 * ux * uy + c1) * (2 * vxy + c2) / ((ux**2 + uy**2 + c1) * (vx + vy + c2))
-    return float(np.mean(s.reshape(len(x), -1).mean(axis=1)))
+    means = []
+    for c in range(a.shape[2]):
+        x, y = np.ascontiguousarray(a[..., c]), np.ascontiguousarray(b[..., c])
+        for plane, out in zip((x, y, x * x, y * y, x * y), u):
+            _window_sums(plane, k, rows, out)
+        ux, uy, uxx, uyy, uxy = u / k**2
+        vx, vy, vxy = sample * (uxx - ux * ux), sample * (uyy - uy * uy), sample * (uxy - ux * uy)
+        s = (2 * ux * uy + c1) * (2 * vxy + c2) / ((ux**2 + uy**2 + c1) * (vx + vy + c2))
+        means.append(s.mean())
+    return float(np.mean(means))
 
 
-def _window_sums(x, k: int):
-    """The sums over every k x k window inside the last two axes of x (each shrinks by
-    k - 1): k shifted slices added along each axis (5x faster than running sums, whose
-    pass down the columns is strided; C-contiguous in and out)."""
-    h = x.shape[-2] - k + 1
-    rows = x[..., :h, :].copy()
+def _window_sums(x, k: int, rows, out):
+    """`out` (h, w) := the sums over every k x k window inside the plane x (H, W): k
+    shifted slices added down the rows into `rows` (h, W), then k along them (5x faster
+    than running sums, whose pass down the columns is strided)."""
+    h, w = out.shape
+    np.copyto(rows, x[:h])
     for i in range(1, k):
-        rows += x[..., i : i + h, :]
-    w = x.shape[-1] - k + 1
-    out = rows[..., :w].copy()
+        rows += x[i : i + h]
+    np.copyto(out, rows[:, :w])
     for i in range(1, k):
-        out += rows[..., i : i + w]
+        out += rows[:, i : i + w]
     return out
 
 
