@@ -621,14 +621,17 @@ def _vertex_normals(r: _Reader, name: str, mesh: trimesh.Trimesh) -> np.ndarray:
     used[np.asarray(mesh.faces).ravel()] = True
     # trimesh keeps a file's normals and computes them otherwise (area-weighted), so the
     # file had its own where they differ from the computed ones; only those are checked
-    # (a vertex that only degenerate faces use has a computed normal of 0).
+    # (a vertex that only degenerate faces use has a computed normal of 0).  A PLY's
+    # header says whether it has them.
     import trimesh
 
     normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
-    computed = trimesh.geometry.weighted_vertex_normals(
-        len(mesh.vertices), mesh.faces, mesh.face_normals, mesh.face_angles
-    )
-    if not present and np.array_equal(normals, computed):
+    if not present and np.array_equal(
+        normals,
+        trimesh.geometry.weighted_vertex_normals(
+            len(mesh.vertices), mesh.faces, mesh.face_normals, mesh.face_angles
+        ),
+    ):
         return _unit_rows(normals, used)
     bad = used & ~(np.isfinite(normals).all(axis=1) & normals.any(axis=1))
     if bad.any():
