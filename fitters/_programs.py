@@ -291,14 +291,15 @@ def _load(kept: Path, exported, leaves, x64: bool, small: bool = False):
     """The executable kept at `kept` of `exported`'s program for `leaves` (checked at its
     first call: `_Kept`); an unreadable one is removed and the program lowered (with x64
     as the caller had it) and compiled anew (one warning)."""
+    anew = functools.partial(_compile_anew, exported, x64=x64, kept=kept, small=small)
     try:
         compiled = serialize_executable.deserialize_and_load(
             kept.read_bytes(), jax.tree.structure((tuple(leaves), {})), exported.out_tree
         )
-        return _Kept(compiled, kept, exported, x64, small)
+        return _Kept(compiled, kept, anew)
     except Exception as e:  # noqa: BLE001 - any unreadable entry is compiled anew
         _unreadable(kept, e)
-    return _compile_anew(exported, leaves, x64, kept, small)
+    return anew(leaves)
 
 
 def _compile_anew(exported, leaves, x64: bool, kept: Path, small: bool = False):
@@ -316,11 +317,10 @@ def _unreadable(kept: Path, e: Exception) -> None:
 class _Kept:
     """A kept executable as read back: its first call runs to the end, and one that fails
     there is removed and its program compiled anew (one warning), so that a bad file costs
-    a compile, never a fit."""
+    a compile, never a fit.  `anew(leaves)` compiles the program anew (`_compile_anew`)."""
 
-    def __init__(self, compiled, kept: Path, exported, x64: bool, small: bool = False):
-        self.compiled, self.kept, self.exported, self.x64 = compiled, kept, exported, x64
-        self.small = small
+    def __init__(self, compiled, kept: Path, anew):
+        self.compiled, self.kept, self.anew = compiled, kept, anew
         self.checked = False
 
     def __call__(self, *leaves):
@@ -331,7 +331,7 @@ class _Kept:
             out = jax.block_until_ready(self.compiled(*leaves))
         except jax.errors.JaxRuntimeError as e:
             _unreadable(self.kept, e)
-            self.compiled = _compile_anew(self.exported, leaves, self.x64, self.kept, self.small)
+            self.compiled = self.anew(leaves)
             out = self.compiled(*leaves)
         self.checked = True
         return out

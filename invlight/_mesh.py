@@ -57,8 +57,8 @@ def import_trimesh():
     if _lean and "trimesh" not in sys.modules:
         with _hidden(TRIMESH_UNUSED):
             import trimesh
-    import trimesh
-
+    else:
+        import trimesh
     return trimesh
 
 
