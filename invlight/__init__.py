@@ -2,6 +2,7 @@
 
 import importlib.metadata
 
+from . import _jaximport  # noqa: F401  (first: it imports JAX, faster)
 from ._cache import cache_folder as cache_folder
 from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._cache import source_digest as source_digest
