@@ -35,11 +35,16 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.experimental import serialize_executable
 
-from invlight import InvlightError, cache_folder, source_digest, write_atomically
+from invlight import (
+    InvlightError,
+    cache_folder,
+    initialize_lapack,
+    source_digest,
+    write_atomically,
+)
 from invlight.pytree import combine, is_array, partition
 
 __all__ = ["Program", "program", "warm_up"]
@@ -221,9 +226,9 @@ class _Entry:
 def warm_up() -> Future:
     """Start, on a worker thread, what the first lowering of a program, or the first run of
     a kept executable, waits for: on the CPU, jaxlib's LAPACK (the step's Cholesky), which
-    JAX initialises from scipy.linalg, an import of 0.2-0.4 s, when it first lowers a
-    linear-algebra operation; a kept executable is not lowered, and without it would call
-    a null function.  `fit` calls this when it has built its problems, just before it
+    JAX initialises from scipy.linalg when it first lowers a linear-algebra operation
+    (`invlight.initialize_lapack`); a kept executable is not lowered, and without it would
+    call a null function.  `fit` calls this when it has built its problems, just before it
     prepares its programs: the import then runs while the programs are traced or loaded
     and the start evaluates (XLA releases the GIL), not against the reading of the inputs,
     which it slowed (0.2 s of a repeat fit here, none of a first)."""
@@ -231,18 +236,7 @@ def warm_up() -> Future:
         done: Future = Future()
         done.set_result(None)
         return done
-    return _COMPILER.submit(_initialize_lapack)
-
-
-def _initialize_lapack() -> None:
-    """What JAX's first lowering of a LAPACK call does (jaxlib's LAPACK from scipy's),
-    without the lowering; by a lowering where jaxlib does not offer it."""
-    try:
-        from jaxlib import lapack
-
-        lapack._lapack.initialize()
-    except (ImportError, AttributeError):
-        jax.jit(jnp.linalg.cholesky).lower(np.eye(1))
+    return _COMPILER.submit(initialize_lapack)
 
 
 # The executables of programs are kept beside them (`<name>-<key>-<machine>.xla`): a repeat

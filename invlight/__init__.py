@@ -2,7 +2,7 @@
 
 import importlib.metadata
 
-from . import _jaximport  # noqa: F401  (first: it imports JAX, faster)
+from . import _imports  # noqa: F401  (first: it imports JAX, faster)
 from ._cache import cache_folder as cache_folder
 from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._cache import source_digest as source_digest
@@ -17,6 +17,7 @@ from ._image import image_bits as image_bits
 from ._image import read_image as read_image
 from ._image import write_atomically as write_atomically
 from ._image import write_image as write_image
+from ._imports import initialize_lapack as initialize_lapack
 from ._mesh import Mesh as Mesh
 from ._records import NO_SPOT as NO_SPOT
 from ._records import RANGES as RANGES

@@ -19,8 +19,9 @@ import threading
 import numpy as np
 
 from ._errors import InvlightError
+from ._imports import lean
 
-__all__ = ["Mesh", "import_trimesh", "lean_imports"]
+__all__ = ["Mesh", "import_trimesh"]
 
 # trimesh's soft dependencies that its import loads (each module imports them in a try and
 # defers the ImportError to the functions that need them: convex hulls, k-d trees, graphs,
@@ -39,22 +40,14 @@ TRIMESH_UNUSED = (
     "scipy.special",
     "scipy.stats",
 )
-_lean = False
-
-
-def lean_imports() -> None:
-    """Import trimesh without `TRIMESH_UNUSED` from now on in this process: for the
-    `invlight` command, whose process runs invlight's code only.  (A library must not:
-    the user's own trimesh calls may need them.)"""
-    global _lean
-    _lean = True
 
 
 def import_trimesh():
-    """The trimesh module; imported without `TRIMESH_UNUSED` after `lean_imports` (when
-    nothing has imported it yet).  They import normally afterwards; only trimesh's
-    functions that need them fail, with their ImportError."""
-    if _lean and "trimesh" not in sys.modules:
+    """The trimesh module; imported without `TRIMESH_UNUSED` after
+    `invlight._imports.lean_imports` (when nothing has imported it yet; a library must
+    not: the user's own trimesh calls may need them).  They import normally afterwards;
+    only trimesh's functions that need them fail, with their ImportError."""
+    if lean() and "trimesh" not in sys.modules:
         with _hidden(TRIMESH_UNUSED):
             import trimesh
     else:

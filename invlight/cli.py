@@ -785,7 +785,7 @@ def entry() -> None:
     Interpreter teardown (JAX's and XLA's, about half a second) is work no one waits
     for: every file is complete and closed, the streams are flushed.  Its process runs
     invlight's code only, so trimesh is imported without what invlight never calls."""
-    from ._mesh import lean_imports
+    from ._imports import lean_imports
 
     lean_imports()
     code = main()

@@ -108,7 +108,7 @@ def test_without_the_cache_nothing_is_kept(folder, cache_off):
 def test_a_repeat_fit_imports_no_mesh_image_solver_or_tracing_library(tmp_path, folder):
     """Its mesh and G-buffers come from the cache, its metrics are NumPy, its programs
     are kept (its records are `invlight.pytree` records): no trimesh, scipy's image
-    modules, optimistix, lineax or equinox."""
+    modules, optimistix, lineax, equinox or the scipy.linalg package."""
     env = {**os.environ, "INVLIGHT_CACHE_DIR": str(tmp_path / "cache")}
     fit = [sys.executable, "-X", "importtime", "-m", "invlight.cli", "fit", str(folder)]
     first = subprocess.run(
@@ -126,7 +126,9 @@ def test_a_repeat_fit_imports_no_mesh_image_solver_or_tracing_library(tmp_path, 
         line.rsplit("|", 1)[-1].strip() for line in again.stderr.splitlines() if "|" in line
     }
     libraries = ("trimesh", "scipy.spatial", "scipy.ndimage", "skimage", "optimistix", "lineax")
-    for module in libraries + ("equinox",):
+    # (jaxlib's LAPACK, which the kept step calls, from scipy.linalg's two Cython modules
+    # alone: `invlight.initialize_lapack`)
+    for module in libraries + ("equinox", "scipy.linalg", "numpy.f2py"):
         assert module not in imported
     a, b = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("a.json", "b.json"))
     assert [p["value"] for p in a] == [p["value"] for p in b]

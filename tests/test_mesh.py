@@ -21,7 +21,8 @@ from invlight._scene import Scene, View, save_scene
 _COMMAND = """
 import json, sys
 import numpy as np
-from invlight._mesh import TRIMESH_UNUSED, lean_imports
+from invlight._imports import lean_imports
+from invlight._mesh import TRIMESH_UNUSED
 lean_imports()
 import invlight
 root, names = sys.argv[1], sys.argv[2:]

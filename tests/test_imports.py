@@ -1,6 +1,7 @@
-"""`import invlight` imports JAX without reading the metadata of every installed package
-(`invlight._jaximport`): JAX must still find a ROCm plugin where one is installed, and
-nothing else may see fewer distributions."""
+"""How invlight imports what it runs on (`invlight._imports`): JAX without reading the
+metadata of every installed package (it must still find a ROCm plugin where one is
+installed, and nothing else may see fewer distributions), and in the command's process
+jaxlib's LAPACK without the scipy.linalg package (the same factorisations)."""
 
 import importlib.metadata
 import json
@@ -8,7 +9,7 @@ import subprocess
 import sys
 import threading
 
-from invlight._jaximport import _only_rocm_candidates
+from invlight._imports import _only_rocm_candidates
 
 # A fresh process: counts the METADATA files read while `import invlight` imports JAX,
 # and reports which ROCm plugin extension JAX found.  The plugin's folder is last on the
@@ -85,3 +86,42 @@ def test_only_the_importing_thread_sees_fewer_distributions(tmp_path):
     assert mine == ["jax_rocm9_plugin"]
     assert seen["names"] == everything
     assert after == everything
+
+
+# The command's process: lean imports, then jaxlib's LAPACK, a Cholesky factorisation and
+# an LU solve (lowered here: a kept executable calls the same kernels), then scipy.linalg.
+_LAPACK = """
+import json, sys
+import numpy as np
+import invlight
+from invlight._imports import lean_imports
+lean_imports()
+invlight.initialize_lapack()
+alone = {m: m in sys.modules for m in ("scipy.linalg", "numpy.f2py", "numpy.testing")}
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+a = np.random.default_rng(0).standard_normal((6, 6))
+a = a @ a.T + 6 * np.eye(6)
+b = np.arange(6.0)
+low = np.asarray(jax.jit(jnp.linalg.cholesky)(a))
+x = np.asarray(jax.jit(jnp.linalg.solve)(a, b))
+import scipy.linalg
+from scipy.linalg import cython_lapack
+print(json.dumps({
+    "alone": alone,
+    "cholesky": float(np.abs(low - np.linalg.cholesky(a)).max()),
+    "solve": float(np.abs(x - np.linalg.solve(a, b)).max()),
+    "same": cython_lapack is sys.modules["scipy.linalg.cython_lapack"],
+    "scipy": float(np.abs(scipy.linalg.solve(a, b) - x).max()),
+}))
+"""
+
+
+def test_the_commands_lapack_loads_without_the_scipy_linalg_package():
+    out = subprocess.run(
+        [sys.executable, "-c", _LAPACK], capture_output=True, text=True, check=True
+    )
+    found = json.loads(out.stdout.strip().splitlines()[-1])
+    assert not any(found["alone"].values()), found["alone"]
+    assert found["cholesky"] < 1e-12 and found["solve"] < 1e-12
+    assert found["same"] and found["scipy"] < 1e-12
