@@ -23,12 +23,16 @@ from ._imports import lean
 
 __all__ = ["Mesh", "import_trimesh"]
 
-# trimesh's soft dependencies that its import loads (each module imports them in a try and
-# defers the ImportError to the functions that need them: convex hulls, k-d trees, graphs,
-# voxels, curve fitting) and that invlight's uses of trimesh (reading meshes, their normals,
-# embree's ray casts) never call: ~0.5-0.8 s of its 1.0-1.6 s.  scipy.sparse stays: trimesh
-# computes vertex normals with it (and it brings scipy.linalg, whose LAPACK jaxlib uses).
+# What trimesh's import loads and invlight's uses of trimesh (reading meshes, their
+# normals, embree's ray casts) never call: its soft dependencies (each module imports them
+# in a try and defers the ImportError to the functions that need them: convex hulls, k-d
+# trees, graphs, voxels, curve fitting), scipy.sparse's graph and linear-algebra modules
+# (trimesh.graph's, in the same try; they bring the scipy.linalg package), and
+# charset_normalizer (an optional import of numpy.f2py, which scipy's array-API layer
+# imports): ~0.7-1.0 s of a 1.0-1.6 s import.  scipy.sparse stays: trimesh computes vertex
+# normals with it.
 TRIMESH_UNUSED = (
+    "charset_normalizer",
     "networkx",
     "scipy.cluster",
     "scipy.constants",
@@ -36,6 +40,8 @@ TRIMESH_UNUSED = (
     "scipy.interpolate",
     "scipy.ndimage",
     "scipy.optimize",
+    "scipy.sparse.csgraph",
+    "scipy.sparse.linalg",
     "scipy.spatial",
     "scipy.special",
     "scipy.stats",

@@ -111,10 +111,14 @@ def test_modules_are_hidden_in_the_importing_thread_only_and_until_it_is_done():
 
 
 def test_trimesh_unused_names_modules_only():
-    # A name here that does not exist would hide nothing; one of a package invlight uses
-    # (scipy.sparse: trimesh's vertex normals; scipy.linalg: jaxlib's LAPACK) must not be.
+    # A name here that does not exist would hide nothing (where its package is installed:
+    # charset_normalizer comes with requests, which not every environment has); one of a
+    # package invlight uses (scipy.sparse: trimesh's vertex normals; scipy.linalg:
+    # jaxlib's LAPACK) must not be.
     import importlib.util
 
+    assert {"networkx", "scipy.spatial"} <= set(TRIMESH_UNUSED)
     for name in TRIMESH_UNUSED:
-        assert importlib.util.find_spec(name) is not None, name
+        if importlib.util.find_spec(name.partition(".")[0]) is not None:
+            assert importlib.util.find_spec(name) is not None, name
     assert not {"scipy", "scipy.sparse", "scipy.linalg"} & set(TRIMESH_UNUSED)
