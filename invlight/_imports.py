@@ -62,7 +62,7 @@ def _only_rocm_candidates():
 
 if "jax" not in sys.modules:
     with _only_rocm_candidates():
-        import jax
+        import jax  # noqa: F401
 
 _lean = False
 
@@ -96,6 +96,7 @@ def initialize_lapack() -> None:
             _load_alone("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
         lapack._lapack.initialize()
     except (ImportError, AttributeError):  # (jaxlib without it: a lowering does it)
+        import jax
         import numpy as np
 
         jax.jit(jax.numpy.linalg.cholesky).lower(np.eye(1))
