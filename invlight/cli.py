@@ -784,7 +784,8 @@ def entry() -> None:
     """The `invlight` program: `main`, then straight out once its output is written.
     Interpreter teardown (JAX's and XLA's, about half a second) is work no one waits
     for: every file is complete and closed, the streams are flushed.  Its process runs
-    invlight's code only, so trimesh is imported without what invlight never calls."""
+    invlight's code only, so it imports jaxlib's LAPACK and trimesh without what invlight
+    never calls (`invlight._imports.lean_imports`)."""
     from ._imports import lean_imports
 
     lean_imports()
