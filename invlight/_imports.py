@@ -107,6 +107,8 @@ def _load_alone(*names) -> None:
     module initialisation imports nothing of it); a name that is not found is left to the
     caller's import."""
     for name in names:
+        if name in sys.modules:
+            continue
         package, _, leaf = name.rpartition(".")
         top = importlib.util.find_spec(package.partition(".")[0])
         if top is None or not top.submodule_search_locations:

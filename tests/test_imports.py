@@ -97,6 +97,7 @@ import invlight
 from invlight._imports import lean_imports
 lean_imports()
 invlight.initialize_lapack()
+invlight.initialize_lapack()  # (again: nothing loaded twice)
 alone = {m: m in sys.modules for m in ("scipy.linalg", "numpy.f2py", "numpy.testing")}
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
