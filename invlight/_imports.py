@@ -104,25 +104,24 @@ def initialize_lapack() -> None:
 
 def _load_alone(*names) -> None:
     """Load extension modules into sys.modules without importing their package (their
-    module initialisation imports nothing of it); a name that is not found is left to the
-    caller's import."""
+    module initialisation imports nothing of it), found by the import system's own path
+    finder in the package's folder; a name that is not found is left to the caller's
+    import."""
     for name in names:
         if name in sys.modules:
             continue
-        package, _, leaf = name.rpartition(".")
-        top = importlib.util.find_spec(package.partition(".")[0])
+        package, _, _ = name.rpartition(".")
+        top = importlib.util.find_spec(package.partition(".")[0])  # (imports nothing)
         if top is None or not top.submodule_search_locations:
-            return
+            continue
         folder = os.path.join(top.submodule_search_locations[0], *package.split(".")[1:])
-        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-            path = os.path.join(folder, leaf + suffix)
-            if os.path.exists(path):
-                spec = importlib.util.spec_from_file_location(name, path)
-                module = importlib.util.module_from_spec(spec)
-                sys.modules[name] = module
-                try:
-                    spec.loader.exec_module(module)
-                except BaseException:
-                    del sys.modules[name]
-                    raise
-                break
+        spec = importlib.machinery.PathFinder.find_spec(name, [folder])
+        if spec is None:
+            continue
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            del sys.modules[name]
+            raise
