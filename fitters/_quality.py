@@ -185,17 +185,67 @@ def _local_sigma(r: np.ndarray, pixel: np.ndarray, width: int) -> float | None:
 
 def _quantiles(x: np.ndarray, q) -> np.ndarray:
     """np.quantile(x, q) (its default, linear interpolation between order statistics),
-    from one partition at the lower order statistics, the upper ones each the least
-    entry above its lower one: 2-4x faster than np.quantile, which partitions at both."""
+    each from the two order statistics it lies between (`_order_statistics`).  The
+    median of 36k values in 0.34 ms against np.quantile's 0.83, 0.09 against 0.48 with
+    half of them one value; p50, p90 and p99 together as fast as np.quantile."""
     x = np.ravel(x)
     position = np.asarray(q, np.float64) * (x.size - 1)
     lo = np.floor(position).astype(np.intp)
-    kth = np.unique(lo)
-    part = np.partition(x, kth)
-    ends = np.append(kth[1:] + 1, x.size)  # the next order statistic lies before these
-    upper = {k: part[k + 1 : e].min() if k + 1 < x.size else part[k] for k, e in zip(kth, ends)}
-    hi = np.array([upper[k] for k in lo])
-    return part[lo] + (hi - part[lo]) * (position - lo)
+    pairs = {k: _order_statistics(x, int(k)) for k in np.unique(lo)}
+    below, above = np.array([pairs[k] for k in lo]).reshape(-1, 2).T
+    t, step = position - lo, above - below
+    return np.where(t >= 0.5, above - step * (1 - t), below + step * t)  # NumPy's lerp
+
+
+_SELECT_AT_ONCE = 8192  # up to this many values: one np.partition
+_SAMPLE = 1024  # about this many values sampled to bracket an order statistic
+
+
+def _order_statistics(x: np.ndarray, k: int) -> tuple[float, float]:
+    """(sorted(x)[k], sorted(x)[k + 1]) of finite 1-D x (the k-th twice for the last k).
+
+    NumPy's partition at one order statistic slows down with ties there, in proportion
+    to their share (36k values: 0.8 ms, 4 ms with half of them one value, as the
+    residuals of a noise-free render's flat regions are).  So a large x is first cut
+    down to the values strictly between two sampled ones that bracket the k-th (Floyd and
+    Rivest's selection): a tied value common enough to slow the partition is sampled, so
+    it is a bracket, counted rather than partitioned.  Each pass removes at least the
+    brackets."""
+    kth, following = _select(x, k)
+    return kth, kth if following == math.inf else following
+
+
+def _select(x: np.ndarray, k: int) -> tuple[float, float]:
+    """`_order_statistics`, with inf for the one after the last."""
+    above = math.inf  # the least value of the whole x above every value of x now
+    while x.size > _SELECT_AT_ONCE:
+        sample = np.sort(x[:: x.size // _SAMPLE])
+        j = k * (sample.size - 1) / (x.size - 1)  # the k-th's expected rank in the sample
+        spread = 2 * math.sqrt(sample.size)  # 4 standard deviations of that rank, or more
+        low = sample[max(math.floor(j - spread), 0)]
+        high = sample[min(math.ceil(j + spread), sample.size - 1)]
+        n_below = np.count_nonzero(x < low)
+        if k < n_below:
+            x, above = x[x < low], low
+            continue
+        n_low = np.count_nonzero(x <= low)
+        if k < n_low:
+            return low, low if k + 1 < n_low else _least_above(x, low, above)
+        n_inside = np.count_nonzero(x < high)
+        if k < n_inside:
+            x, k, above = x[(x > low) & (x < high)], k - n_low, high
+            continue
+        n_high = np.count_nonzero(x <= high)
+        if k < n_high:
+            return high, high if k + 1 < n_high else _least_above(x, high, above)
+        x, k = x[x > high], k - n_high
+    part = np.partition(x, k)
+    return part[k], part[k + 1 :].min() if k + 1 < x.size else above
+
+
+def _least_above(x: np.ndarray, value, above):
+    """The least entry of x above `value`, else `above`."""
+    return np.min(x, where=x > value, initial=above)
 
 
 def _median(x: np.ndarray) -> float:

@@ -256,9 +256,22 @@ def test_huber_recovers_the_truth_from_the_good_views_of_a_black_view_set():
     assert "views[3]" in a.fit_quality["reason"] and "--drop-views 3" in a.fit_quality["reason"]
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 16, 1001])
+@pytest.mark.parametrize("n", [1, 2, 3, 16, 1001, 8193, 40000])
 def test_quantiles_are_numpys(n):
+    """Equal to np.quantile to the last bit, ties included: a noise-free render's flat
+    regions give one residual value to most pixels (large arrays are bracketed by sampled
+    values first, and a tied value is counted there rather than partitioned)."""
     rng = np.random.default_rng(n)
-    q = [0.0, 0.5, 0.5, 0.9, 0.95, 0.99, 1.0]
-    for x in (rng.standard_normal(n) ** 2, rng.integers(0, 3, n).astype(float)):  # ties too
-        np.testing.assert_allclose(_quantiles(x, q), np.quantile(x, q), rtol=1e-15, atol=0)
+    q = [0.0, 0.001, 0.5, 0.5, 0.9, 0.95, 0.99, 1.0]
+    flat = rng.standard_normal(n)
+    flat[rng.random(n) < 0.7] = 0.25  # most values one value
+    sparse = np.where(rng.random(n) < 0.01, 1.0, 0.0)  # almost all zero
+    ordered = np.sort(rng.standard_normal(n))[::-1].copy()
+    for x in (
+        rng.standard_normal(n) ** 2,
+        rng.integers(0, 3, n).astype(float),
+        flat,
+        sparse,
+        ordered,
+    ):
+        np.testing.assert_array_equal(_quantiles(x, q), np.quantile(x, q))
