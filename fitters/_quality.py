@@ -432,19 +432,21 @@ def ssim(a, b, k: int = SSIM_WINDOW) -> float:
     that lie inside the image, then over the channels)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     height, width = a.shape[0] - k + 1, a.shape[1] - k + 1
-    # A channel at a time, each plane's sums in arrays that stay in cache (the five planes
-    # of all three channels at once: 1.7x slower, the same values).
-    rows, u = np.empty((height, a.shape[1])), np.empty((5, height, width))
+    # A channel at a time, each plane's sums in arrays that stay in cache (the planes of
+    # all three channels at once: 1.7x slower, the same values).  The formula needs the
+    # variances only summed, so four planes: x, y, x^2 + y^2 and xy.
+    rows, u = np.empty((height, a.shape[1])), np.empty((4, height, width))
     c1, c2 = 0.01**2, 0.03**2
     sample = k**2 / (k**2 - 1)
     means = []
     for c in range(a.shape[2]):
         x, y = np.ascontiguousarray(a[..., c]), np.ascontiguousarray(b[..., c])
-        for plane, out in zip((x, y, x * x, y * y, x * y), u):
+        for plane, out in zip((x, y, x * x + y * y, x * y), u):
             _window_sums(plane, k, rows, out)
-        ux, uy, uxx, uyy, uxy = u / k**2
-        vx, vy, vxy = sample * (uxx - ux * ux), sample * (uyy - uy * uy), sample * (uxy - ux * uy)
-        s = (2 * ux * uy + c1) * (2 * vxy + c2) / ((ux**2 + uy**2 + c1) * (vx + vy + c2))
+        ux, uy, usq, uxy = u / k**2
+        vxy = sample * (uxy - ux * uy)
+        sum_v = sample * (usq - ux * ux - uy * uy)  # vx + vy
+        s = (2 * ux * uy + c1) * (2 * vxy + c2) / ((ux**2 + uy**2 + c1) * (sum_v + c2))
         means.append(s.mean())
     return float(np.mean(means))
 
