@@ -302,7 +302,9 @@ def assess(
     pixels = [None] * n if pixels is None else list(pixels)
     widths = [None] * n if widths is None else list(widths)
     stats = _per_view(
-        lambda i: _view_stats(residuals[i], floors[i], pixels[i], widths[i]), range(n)
+        lambda i: _view_stats(residuals[i], floors[i], pixels[i], widths[i]),
+        range(n),
+        sum(len(np.reshape(r, (-1, 3))) for r in residuals),
     )
     views = [{"name": name, **s} for name, s in zip(names, stats)]
     counts = np.array([3 * v["pixels"] for v in views], dtype=np.float64)
@@ -387,16 +389,22 @@ def assess_problem(scene, problem, r, n_params: int = 0) -> Assessment:
     def metrics(i):
         return image_metrics(observed[i], residuals[i], pixels[i], views[i].width, views[i].height)
 
-    for stats, found in zip(result.views, _per_view(metrics, range(len(views)))):
-        stats.update(found)
+    found = _per_view(metrics, range(len(views)), sum(len(p) for p in pixels))
+    for stats, metric in zip(result.views, found):
+        stats.update(metric)
     return result
 
 
-def _per_view(fn, views) -> list:
-    """[fn(i) for i in views], on two threads: NumPy's partitions and arithmetic release
-    the GIL (8 views of 12k pixels: 77 -> 49 ms)."""
+_THREADED = 16384  # pixels per view (on average) from which `_per_view` uses two threads
+
+
+def _per_view(fn, views, pixels: int) -> list:
+    """[fn(i) for i in views] of views with `pixels` in all, on two threads when they
+    are large: NumPy's partitions and arithmetic release the GIL, for long enough on
+    large arrays (8 views of 48k pixels: 167 -> 118 ms, 27k: 87 -> 75 ms), not on small
+    ones (8 of 12k: 46 ms on one thread, 52 ms on two)."""
     views = list(views)
-    if len(views) < 2:
+    if len(views) < 2 or pixels < _THREADED * len(views):
         return [fn(i) for i in views]
     with ThreadPoolExecutor(2, thread_name_prefix="invlight-assess") as pool:
         return list(pool.map(fn, views))
