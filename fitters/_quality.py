@@ -304,7 +304,7 @@ def assess(
     stats = _per_view(
         lambda i: _view_stats(residuals[i], floors[i], pixels[i], widths[i]),
         range(n),
-        sum(len(np.reshape(r, (-1, 3))) for r in residuals),
+        sum(np.size(r) // 3 for r in residuals),
     )
     views = [{"name": name, **s} for name, s in zip(names, stats)]
     counts = np.array([3 * v["pixels"] for v in views], dtype=np.float64)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 
@@ -78,6 +80,32 @@ def test_white_noise_is_good_at_any_level(sigma):
     assert v["abs_residual_p50"] < v["abs_residual_p90"] < v["abs_residual_p99"]
     assert v["local_sigma"] == pytest.approx(sigma, rel=0.1)
     assert v["mad_sigma"] == pytest.approx(sigma, rel=0.1)
+
+
+def test_views_on_two_threads_are_assessed_as_on_one(monkeypatch):
+    # Views of 16k pixels or more (on average) are assessed on two threads, smaller ones
+    # on one (`_per_view`): the same stats either way.
+    import fitters._quality as quality
+
+    r, px = _grid(n_views=4, sigma=0.01, width=64)
+    r[1] = r[1] * 0 + 0.02  # one value for every pixel: ties throughout
+    one = assess(r, [1e-3] * 4, _names(4), pixels=px, widths=[64] * 4)
+    monkeypatch.setattr(quality, "_THREADED", 1)
+    monkeypatch.setattr(quality, "ThreadPoolExecutor", _Counting)
+    monkeypatch.setattr(_Counting, "made", 0)
+    two = assess(r, [1e-3] * 4, _names(4), pixels=px, widths=[64] * 4)
+    assert _Counting.made == 1
+    assert two.views == one.views and two.fit_quality == one.fit_quality
+
+
+class _Counting(ThreadPoolExecutor):
+    """A ThreadPoolExecutor that counts how many are made."""
+
+    made = 0
+
+    def __init__(self, *args, **kwargs):
+        type(self).made += 1
+        super().__init__(*args, **kwargs)
 
 
 def test_heteroscedastic_noise_is_good():
