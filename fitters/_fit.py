@@ -22,7 +22,7 @@ from ._problem import LOSSES, Residuals, in_precision, make_problem
 from ._programs import warm_up
 from ._quality import Assessment, assess_problem
 from ._result import FitResult, Progress, Stats, Status
-from ._solve import SPOT_SCHEDULE, Settings, Space, plan, prepare_steps, solve
+from ._solve import SPOT_SCHEDULE, Settings, Space, plan, prepare_steps, refine, solve
 from ._solvers import MINIMISERS, SOLVERS
 from ._start import start
 
@@ -125,7 +125,10 @@ def fit(
             levels,
             _reporter(callback, t0),
         )
-        values = space.values_at(solution.u)
+        u = solution.u
+        if linear and settings.jdtype != jnp.float64:
+            u = refine(settings, space, u, whole)
+        values = space.values_at(u)
         resolution = np.zeros(len(params))
         resolution[list(begin.active)] = solution.resolution
         analysis = analyse(

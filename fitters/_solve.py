@@ -276,6 +276,35 @@ def run_stage(
     return Solution(at, status, tuple(costs), tuple(times), seconds, None)
 
 
+def refine(settings: Settings, space: Space, u, problem) -> np.ndarray:
+    """A float32 solve's end u, moved by one float64 Gauss-Newton step on `problem` (every
+    pixel, float64: the analysis') where that step would move some value by more than
+    rtol of itself, and kept if it lowers the float64 cost.  float32's resolution of the
+    cost can stop a solve short of what its float64 products resolve: under k2 = 50, k0
+    and k1 ended 1.2e-3 and 2.6e-3 off on an AVX-512 machine, their standard errors
+    4e-5 (on an AVX2 one the same solve ended within 1e-3).  On GL's exact edge, the
+    cutoffs (found by their search) held; the linear loss only (the products are its).
+    The analysis asks for the same two products (`value_gram` keeps them): at most one
+    evaluation more than without it, and none where the solve had settled."""
+    moving = [k for k, p in enumerate(space.sub) if p.field != "spot_cutoff"]
+    if not moving:
+        return u
+    edge = np.asarray(0.0)
+    here = space.values_at(u)
+    G, g, r = value_gram(space.residuals, here, problem, edge)
+    rows = np.asarray(space.active)[moving]
+    scale = space.dvalue_du(u)[moving]  # to u: J_u = J_v diag(dv/du)
+    hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
+    step = np.linalg.lstsq(hessian, -scale * np.asarray(g, np.float64)[rows], rcond=None)[0]
+    moved = np.array(u, np.float64)
+    moved[moving] += step
+    there = space.values_at(moved)
+    if _settled(here, there, settings.rtol) or not np.all(np.isfinite(there)):
+        return u
+    _, _, r_there = value_gram(space.residuals, there, problem, edge)
+    return moved if sum_of_squares(r_there) < sum_of_squares(r) else u
+
+
 def _settled(before, after, rtol: float) -> bool:
     """Whether a move from values `before` to `after` changes none by more than rtol of
     itself (of 1e-3 for values near 0)."""

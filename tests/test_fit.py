@@ -45,6 +45,26 @@ def test_noise_free_round_trip_recovers_every_parameter(spot, dtype, tol):
     assert len(fit_json["parameters"]) == len(result.parameters)
 
 
+def test_a_float32_fit_ends_at_the_float64_solution(spot, monkeypatch):
+    # Its last step is a float64 Gauss-Newton step on every pixel (`fitters._solve.refine`):
+    # float32's resolution of the cost stops the solve ~1e-6 off here.
+    import fitters._fit
+
+    wide = fitters.fit(spot.scene, list(spot.images), dtype="float64")
+    narrow = fitters.fit(spot.scene, list(spot.images), dtype="float32")
+    monkeypatch.setattr(fitters._fit, "refine", lambda settings, space, u, problem: u)
+    unrefined = fitters.fit(spot.scene, list(spot.images), dtype="float32")
+
+    def error(result):
+        return max(rel_error(spot, p) for p in result.parameters if "cutoff" not in p["name"])
+
+    assert error(narrow) < error(unrefined) / 10
+    assert error(narrow) < 2 * error(wide) + 1e-9
+    for a, b in zip(narrow.parameters, wide.parameters):
+        assert a["value"] == pytest.approx(b["value"], rel=1e-6, abs=1e-9), a["name"]
+    assert narrow.stats.rmse < unrefined.stats.rmse
+
+
 def test_coarse_to_fine_schedule_reaches_the_full_resolution_answer(spot):
     """subsample=(1/4, 1): annealed on a quarter of the pixels, finished on all of them;
     the answer is the full-resolution one (noise-free: the truth)."""

@@ -454,13 +454,6 @@ def _bug(test: str, case: str, dtypes, reason: str, raises=None) -> None:
 
 _bug(
     "values",
-    "exponent_128",
-    ["float32"],
-    "fitters: float32 creeps towards the range end (the sin transform is flat there) and "
-    "stops with shininess 23.976 (truth 24): 1.01e-3 relative, just over float32's 1e-3",
-)
-_bug(
-    "values",
     "saturated_ldr",
     ["float32"],
     "fitters: in float32 material.specular[0] stays at its start 1.0 (truth 0.8) and the "
