@@ -105,6 +105,15 @@ class Space:
     def dvalue_du(self, u) -> np.ndarray:
         return np.array([p.dvalue_du(u[k]) for k, p in enumerate(self.sub)])
 
+    def products_in(self, G, g, u, moving, d) -> tuple[np.ndarray, np.ndarray]:
+        """The Gauss-Newton Hessian and gradient in z, from `value_gram`'s JᵀJ and Jᵀr in
+        the values, at the active scalars' u: v = v(u), u = u0 + d z over the `moving`
+        ones (indices into `active`), so J_z = J_v diag(dv/du d)."""
+        scale = (self.dvalue_du(u) * d)[moving]
+        rows = np.asarray(self.active)[moving]
+        hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
+        return hessian, scale * np.asarray(g, np.float64)[rows]
+
 
 @dataclasses.dataclass(frozen=True)
 class Run:
@@ -292,12 +301,9 @@ def refine(settings: Settings, space: Space, u, problem) -> np.ndarray:
     edge = np.asarray(0.0)
     here = space.values_at(u)
     G, g, r = value_gram(space.residuals, here, problem, edge)
-    rows = np.asarray(space.active)[moving]
-    scale = space.dvalue_du(u)[moving]  # to u: J_u = J_v diag(dv/du)
-    hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
-    step = np.linalg.lstsq(hessian, -scale * np.asarray(g, np.float64)[rows], rcond=None)[0]
-    moved = np.array(u, np.float64)
-    moved[moving] += step
+    unit = np.ones(len(u))  # (z = u - u0)
+    hessian, grad = space.products_in(G, g, u, moving, unit)
+    moved = _moved(u, moving, unit, np.linalg.lstsq(hessian, -grad, rcond=None)[0])
     there = space.values_at(moved)
     if _settled(here, there, settings.rtol) or not np.all(np.isfinite(there)):
         return u
@@ -393,11 +399,7 @@ def _least_squares_steps(settings, space: Space, stage: Run, u, d, problem, limi
         at = _moved(u, moving, d, trial)
         here = space.values_at(at)
         G, g, r = value_gram(space.residuals, np.asarray(here, dtype), problem, smoothing)
-        # To z: v = v(u), u = u0 + d z, so J_z = J_v diag(dv/du d) over the moving scalars.
-        scale = (space.dvalue_du(at) * d)[moving]
-        rows = np.asarray(space.active)[moving]
-        grad = scale * np.asarray(g, np.float64)[rows]
-        hessian = np.asarray(G, np.float64)[np.ix_(rows, rows)] * np.outer(scale, scale)
+        hessian, grad = space.products_in(G, g, at, moving, d)
         cast = lambda x: np.asarray(x, dtype)  # noqa: E731
         f = 0.5 * sum_of_squares(r)
         state, (y, y_eval, cost, done, ok) = _advance(
