@@ -60,26 +60,64 @@ def _dot(a, b):
 def _normalize(v):
     """(v / |v|, |v|) of v = (x, y, z); the zero vector maps to ((0, 0, 0), 0).
 
-    The vector is first divided by its largest component, so that no intermediate (|v|^2
-    or the |v|^-3 in its derivative) under- or overflows: derivatives stay of their true
-    size, ~1/|v|.  Vectors whose largest component is below the smallest normal float have no
-    usable direction and count as zero.
+    The vector is first scaled by the power of two that brings its largest component m
+    into [1, 2) (`_exponent_scales`: exact, and no division), so that |v|^2 neither under-
+    nor overflows; vectors whose largest component is below the smallest normal float
+    have no usable direction and count as zero.  The derivative is GL's geometry, not the
+    scaling's: d(v/|v|) = (dv - u (u . dv)) / |v| and d|v| = u . dv (u = v/|v|), finite
+    and of their true size, ~1/|v|.  With no division in the scaling (and none traced for
+    the derivative), XLA:CPU keeps one value per vector, 1/|v/2^e|, where it kept 1/m and
+    the scaled components (60 -> 35 fusions in `shade_soa`'s headline scene).
     """
-    x, y, z = v
+    return _unit_and_length(*v)
+
+
+def _exponent_scales(m):
+    """(2^-e, 2^e) for m in [2^e, 2^(e+1)), from m's exponent bits (m >= 0).  e is clamped
+    below the largest exponent, so that 2^-e stays a normal float (m >= 2^(emax-1) then
+    scales into [1, 4)); for zero and subnormal m the pair is meaningless (`_normalize`
+    counts such vectors as zero)."""
+    info = jnp.finfo(m.dtype)
+    bits = jnp.dtype(f"int{info.bits}")
+    shift, bias = bits.type(info.nmant), bits.type(info.maxexp - 1)
+    e = jax.lax.shift_right_logical(jax.lax.bitcast_convert_type(m, bits), shift)
+    e = jnp.minimum(e, 2 * bias - 1)
+    power = lambda k: jax.lax.bitcast_convert_type(jax.lax.shift_left(k, shift), m.dtype)  # noqa: E731
+    return power(2 * bias - e), power(e)
+
+
+def _unit_parts(x, y, z):
+    """(v / |v|, |v|, 1 / |v/2^e|, 2^-e) of `_normalize` (2^e: `_exponent_scales`), the
+    first three 0 for a zero vector.  1/|v| itself is not formed: it is subnormal for
+    |v| > 1/tiny, which XLA:CPU flushes to zero."""
     dtype = jnp.result_type(x, y, z)
-    # |v| and v/|v| are exact for any positive scale m, so m carries no derivative.
-    m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(jnp.abs(x), jnp.abs(y)), jnp.abs(z)))
+    x, y, z = (jnp.asarray(c, dtype) for c in (x, y, z))
+    m = jnp.maximum(jnp.maximum(jnp.abs(x), jnp.abs(y)), jnp.abs(z))
     nonzero = m > jnp.finfo(dtype).tiny
-    inv_m = 1 / jnp.where(nonzero, m, 1)
-    u = (x * inv_m, y * inv_m, z * inv_m)
-    # |u| >= 1 where nonzero (its largest component is +-1): the root is safe there.
+    down, up = _exponent_scales(m)
+    u = (x * down, y * down, z * down)
+    # |u| >= 1 where nonzero (its largest component is in [1, 4)): the root is safe there.
     # sqrt(1 / x), not 1 / sqrt(x): XLA rewrites the latter to rsqrt, which XLA:CPU does
     # not vectorise (~5x slower).
     length2 = jnp.where(nonzero, _dot(u, u), 1)
-    inv_length = jnp.sqrt(1 / length2)
-    unit = tuple(jnp.where(nonzero, c * inv_length, 0) for c in u)
-    length = jnp.where(nonzero, m * (length2 * inv_length), 0)
+    inv_length = jnp.where(nonzero, jnp.sqrt(1 / length2), 0)
+    length = jnp.where(nonzero, up * (length2 * inv_length), 0)
+    return tuple(c * inv_length for c in u), length, inv_length, down
+
+
+@jax.custom_jvp
+def _unit_and_length(x, y, z):
+    unit, length, _, _ = _unit_parts(x, y, z)
     return unit, length
+
+
+@_unit_and_length.defjvp
+def _unit_and_length_jvp(primals, tangents):
+    unit, length, inv_length, down = _unit_parts(*primals)
+    along = _dot(unit, tangents)
+    # ((dv - u (u . dv)) / |v/2^e|) 2^-e: no intermediate smaller than the result.
+    d_unit = tuple(((t - u * along) * inv_length) * down for t, u in zip(tangents, unit))
+    return (unit, length), (d_unit, along)
 
 
 def _const(x, dtype):

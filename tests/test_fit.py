@@ -47,21 +47,36 @@ def test_noise_free_round_trip_recovers_every_parameter(spot, dtype, tol):
 
 def test_a_float32_fit_ends_at_the_float64_solution(spot, monkeypatch):
     # Its last step is a float64 Gauss-Newton step on every pixel (`fitters._solve.refine`):
-    # float32's resolution of the cost stops the solve ~1e-6 off here.
-    import fitters._fit
+    # float32's resolution of the cost can stop its solve short (under k2 = 50 on an
+    # AVX-512 machine, k0 1.2e-3 off).  Here the solve's end is also moved 1e-4 off in
+    # the solver's unknowns (the cutoff, which the step holds, left where it was), and the
+    # step must bring it back.
+    import dataclasses
 
-    wide = fitters.fit(spot.scene, list(spot.images), dtype="float64")
-    narrow = fitters.fit(spot.scene, list(spot.images), dtype="float32")
-    monkeypatch.setattr(fitters._fit, "refine", lambda settings, space, u, problem: u)
-    unrefined = fitters.fit(spot.scene, list(spot.images), dtype="float32")
+    import fitters._fit
 
     def error(result):
         return max(rel_error(spot, p) for p in result.parameters if "cutoff" not in p["name"])
 
-    assert error(narrow) < error(unrefined) / 10
-    assert error(narrow) < 2 * error(wide) + 1e-9
-    for a, b in zip(narrow.parameters, wide.parameters):
-        assert a["value"] == pytest.approx(b["value"], rel=1e-6, abs=1e-9), a["name"]
+    wide = fitters.fit(spot.scene, list(spot.images), dtype="float64")
+    plain = fitters.fit(spot.scene, list(spot.images), dtype="float32")
+    solve = fitters._fit.solve
+
+    def short(settings, space, *args):
+        solution = solve(settings, space, *args)
+        off = np.array([0.0 if p.field == "spot_cutoff" else 1e-4 for p in space.sub])
+        return dataclasses.replace(solution, u=solution.u + off)
+
+    monkeypatch.setattr(fitters._fit, "solve", short)
+    narrow = fitters.fit(spot.scene, list(spot.images), dtype="float32")
+    monkeypatch.setattr(fitters._fit, "refine", lambda settings, space, u, problem: u)
+    unrefined = fitters.fit(spot.scene, list(spot.images), dtype="float32")
+
+    assert error(unrefined) > 1e-4  # (4.7e-4; the step: 2.8e-7, its square's size)
+    assert error(narrow) < error(unrefined) / 100 and error(plain) < 1e-6
+    for result in (plain, narrow):
+        for a, b in zip(result.parameters, wide.parameters):
+            assert a["value"] == pytest.approx(b["value"], rel=1e-6, abs=1e-9), a["name"]
     assert narrow.stats.rmse < unrefined.stats.rmse
 
 

@@ -398,6 +398,46 @@ def test_values_and_jacobians_finite_at_the_extremes(dtype, local_viewer):
                                    rtol=1e-5 if dtype == np.float32 else 1e-12, atol=1e-6)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_normalize_is_exact_and_finite_over_the_whole_exponent_range(dtype):
+    # `_normalize` scales each vector by a power of two from its largest component's
+    # exponent bits: from the smallest normal float to the largest finite vector, the unit
+    # vector, the length and their derivatives (GL's geometry: (dv - u (u.dv)) / |v| and
+    # u.dv) match float64 NumPy; below the smallest normal the vector counts as zero.
+    # (XLA:CPU treats subnormal inputs as zero, so every component here is normal.)
+    from invlight._shade import _normalize
+
+    info = np.finfo(dtype)
+    direction = np.array([0.6, -0.48, 0.64])  # unit, every component non-zero
+    scales = np.array([info.tiny / 0.47, info.tiny * 3, 1e-20, 1.0, 1e20, info.max / 2])
+    V = (scales[:, None] * direction).astype(dtype)
+    dV = np.tile(np.array([0.3, 0.2, -0.1], dtype), (len(scales), 1))
+
+    def f(x, y, z):
+        unit, length = _normalize((x, y, z))
+        return (*unit, length)
+
+    cols = lambda A: tuple(jnp.asarray(A[:, i]) for i in range(3))  # noqa: E731
+    values, tangents = jax.jit(lambda v, t: jax.jvp(f, v, t))(cols(V), cols(dV))
+    values, tangents = np.stack(values, 1), np.stack(tangents, 1)
+    v64 = V.astype(np.float64)
+    length = np.sqrt(np.sum((v64 / scales[:, None]) ** 2, 1)) * scales
+    unit = v64 / length[:, None]
+    along = np.sum(unit * dV, 1)
+    d_unit = (dV - unit * along[:, None]) / length[:, None]
+    rtol = 4 * info.eps
+    np.testing.assert_allclose(values[:, :3], unit, rtol=rtol)
+    np.testing.assert_allclose(values[:, 3], length, rtol=rtol)
+    # (true sizes below the smallest normal flush to zero: |v| near the largest float)
+    np.testing.assert_allclose(tangents[:, :3], d_unit, rtol=rtol, atol=info.tiny)
+    # (u.dv = 0.02 is a sum of terms of up to 0.18: its error is absolute)
+    np.testing.assert_allclose(tangents[:, 3], along, rtol=rtol, atol=rtol)
+    zero, subnormal = np.zeros(3, dtype), (direction * info.tiny / 4).astype(dtype)
+    for v in (zero, subnormal):
+        out, d = jax.jvp(f, tuple(jnp.asarray(c) for c in v), tuple(jnp.ones((), dtype) for _ in v))
+        assert np.all(np.asarray(out) == 0) and np.all(np.asarray(d) == 0)
+
+
 # --- model only what the scene requires --------------------------------------------------
 
 
@@ -431,14 +471,14 @@ def test_absent_terms_are_not_computed():
     for absent in ("exp", "log", "pow", "cos", "custom_jvp_call"):
         assert absent not in simple
     everything = _primitives(full, [spot])
-    assert everything.count("custom_jvp_call") == 2  # the specular and the spot power
+    assert everything.count("exp") == 2  # the specular and the spot power (`_pow`)
     assert "cos" in everything
     assert len(simple) < len(everything) / 3
     # Each feature alone adds its own work.
     spec_only = _primitives(full, [Light()])
-    assert spec_only.count("custom_jvp_call") == 1 and "cos" not in spec_only
+    assert spec_only.count("exp") == 1 and "cos" not in spec_only
     cone_only = _primitives(plain, [Light(position=(0, 0, 0, 1), spot_cutoff=30.0)])
-    assert "cos" in cone_only and "custom_jvp_call" not in cone_only  # exponent 0: a step
+    assert "cos" in cone_only and "exp" not in cone_only  # exponent 0: a step
     att_only = _primitives(plain, [Light(position=(0, 0, 0, 1), attenuation=(1, 0.1, 0))])
     point_only = _primitives(plain, [Light(position=(0, 0, 0, 1))])
     assert len(att_only) > len(point_only) and "cos" not in att_only
