@@ -430,15 +430,28 @@ def shade_soa(
     components.  Everything else is as for `shade`.  More than `BLOCK` points are shaded
     a block at a time (`_blocked`).
     """
+    return _shade_blocked(
+        P, n, material, lights, light_model, orthographic, spot_smoothing, eye, dtype, False
+    )
+
+
+def _shade_blocked(
+    P, n, material, lights, light_model, orthographic, spot_smoothing, eye, dtype, rows: bool
+):
+    """`shade_soa`'s channels, or with `rows` the (N, 3) colours of `shade`, interleaved a
+    block at a time (in cache: 10^6 points, float32, 32.8 -> 21.1 ms against the
+    channels' 19.5, for the (N, 3) copy of three (N,) arrays runs ~5 ns an element)."""
     dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
 
     def block(*xs):
         P, n, E, ortho = _unpack(xs, eye, orthographic, per_point)
-        return _shade_points(
+        channels = _shade_points(
             P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing, xs[0].shape
         )
+        return (_interleave(channels),) if rows else channels
 
-    return _blocked(block, arrays, size, PARALLEL_BLOCK if size >= PARALLEL_POINTS else BLOCK)
+    out = _blocked(block, arrays, size, PARALLEL_BLOCK if size >= PARALLEL_POINTS else BLOCK)
+    return out[0] if rows else out
 
 
 def shade_basis_soa(
@@ -641,18 +654,10 @@ def shade(
             dtype,
             spot_smoothing,
         )
-    channels = shade_soa(
-        columns(P),
-        columns(n),
-        material,
-        lights,
-        light_model,
-        orthographic=orthographic,
-        spot_smoothing=spot_smoothing,
-        eye=E,
-        dtype=dtype,
-    )
-    return _interleave(channels)
+    return _shade_blocked(
+        columns(P), columns(n), material, lights, light_model, orthographic, spot_smoothing, E,
+        dtype, True,
+    )  # fmt: skip
 
 
 def _interleave(channels):
