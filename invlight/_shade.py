@@ -439,8 +439,9 @@ def _shade_blocked(
     P, n, material, lights, light_model, orthographic, spot_smoothing, eye, dtype, rows: bool
 ):
     """`shade_soa`'s channels, or with `rows` the (N, 3) colours of `shade`, interleaved a
-    block at a time (in cache: 10^6 points, float32, 32.8 -> 21.1 ms against the
-    channels' 19.5, for the (N, 3) copy of three (N,) arrays runs ~5 ns an element)."""
+    block at a time: in cache, where over whole arrays the (N, 3) copy of three (N,) ones
+    ran ~5 ns an element (10^6 points, float32: 36.7 -> 21.0 ms, ~10 % over the channels
+    alone)."""
     dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
 
     def block(*xs):
