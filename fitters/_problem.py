@@ -28,7 +28,7 @@ from invlight import (
 )
 from invlight.pytree import Record, field, is_array, replace
 
-from ._params import jacobian_blocks, records
+from ._params import COLOUR_FIELDS, Parameter, group_value, jacobian_blocks, records
 
 __all__ = [
     "LOSSES",
@@ -356,9 +356,12 @@ class Residuals(Record):
     params: tuple = field(static=True)
     loss: str = field(static=True, default="linear")
     loss_scale: float = field(static=True, default=0.05)
+    # Inside a compiled program (`fitters._programs`): the values of `fixed_colours`, its
+    # inputs; () elsewhere, where they are the scene's own.
+    colours: tuple = ()
 
     def __call__(self, values, problem: Problem, spot_smoothing=None):
-        m, ls, lm = records(self.scene, list(self.params), values)
+        m, ls, lm = self.records(values)
         return residuals(
             m,
             ls,
@@ -377,12 +380,49 @@ class Residuals(Record):
             float(np.asarray(li.spot_cutoff)) != NO_SPOT for li in self.scene.lights
         )
 
+    def fixed_colours(self) -> tuple[Parameter, ...]:
+        """The colour groups (material, light and global ambient colours) that are not free
+        and not zero.  A compiled program takes their values as inputs (`colour_values`)
+        rather than as constants of its code: sets that differ only in such colours (known
+        lights, a measured material) share their programs.  Zero ones stay constants, and
+        so does everything else the shading specialises on (GL's attenuation (1, 0, 0),
+        directional lights, cutoff 180): the program's structure."""
+        free = {p.group for p in self.params}
+        groups = ["material." + f for f in COLOUR_FIELDS] + ["light_model.ambient"]
+        for i in range(len(self.scene.lights)):
+            groups += [f"lights.{i}.{f}" for f in ("ambient", "diffuse", "specular")]
+        found = (g for g in groups if g not in free and np.any(group_value(self.scene, g)))
+        return tuple(Parameter.named(g) for g in found)
+
+    def colour_values(self) -> tuple[np.ndarray, ...]:
+        """The scene's values of `fixed_colours`, float64."""
+        return tuple(group_value(self.scene, p.group) for p in self.fixed_colours())
+
+    def with_colours(self, colours) -> Residuals:
+        """This residual with `fixed_colours` at `colours` (a program's inputs)."""
+        return replace(self, colours=tuple(colours))
+
+    def records(self, values):
+        """(material, lights, light_model) at the free parameters' `values` (`records`),
+        with `fixed_colours` at `colours` where they are given (in the values' dtype)."""
+        if not self.colours:
+            return records(self.scene, list(self.params), values)
+        values = [values[k] for k in range(len(self.params))]
+        dtype = jnp.result_type(*values)
+        colours = [jnp.asarray(c, dtype) for c in self.colours]
+        return records(self.scene, [*self.params, *self.fixed_colours()], [*values, *colours])
+
     def key(self) -> str:
         """What a trace of this residual depends on besides its arguments' arrays (a
-        compiled program's key, `fitters._programs`): the records' values (what is not
-        free is concrete in the program), the free parameters and the loss."""
-        records = (self.scene.material, tuple(self.scene.lights), self.scene.light_model)
-        leaves, treedef = jax.tree.flatten(records)
+        compiled program's key, `fitters._programs`): the records' values but the free
+        ones and `fixed_colours` (inputs of the program: everything else is concrete in
+        it), the free parameters and the loss."""
+        colours = [
+            Parameter.named(f"{p.group}[{i}]") for p in self.fixed_colours() for i in range(3)
+        ]
+        inputs = [*self.params, *colours]
+        material, lights, model = records(self.scene, inputs, np.full(len(inputs), np.nan))
+        leaves, treedef = jax.tree.flatten((material, tuple(lights), model))
         values = [np.asarray(x).tolist() for x in leaves]
         names = [p.name for p in self.params]
         return f"{treedef} {values} {names} {self.loss} {self.loss_scale!r}"
@@ -488,7 +528,7 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
     shade = lambda *r: [shade_basis(*r, c, spot_smoothing, channels=True) for c in chunks]  # noqa: E731
     rest = next((b for b, channels in blocks if channels[0] is None), None)
     if rest is None:
-        primal = shade(*records(res.scene, list(res.params), list(values)))
+        primal = shade(*res.records(list(values)))
     else:
         primal, tangent = zip(
             *(_rest_tangents(res, values, rest, c, spot_smoothing) for c in chunks)
@@ -538,7 +578,7 @@ def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
         (_, _, factors, channels), dchannels = _row_tangents(res, values, rest, shade)
         return list(factors) + list(channels) + list(dchannels)
 
-    constant, colours = _basis_colours(records(res.scene, list(res.params), list(values)), chunk)
+    constant, colours = _basis_colours(res.records(list(values)), chunk)
     T = colours.shape[0]
     if size <= block:
         out = one(chunk)
@@ -611,6 +651,6 @@ def _shading_of(res: Residuals, values, block, shade):
         ys = [values[k] for k in range(n)]
         for j, k in enumerate(block):
             ys[k] = yb[j]
-        return shade(*records(res.scene, list(res.params), ys))
+        return shade(*res.records(ys))
 
     return at, values[jnp.array(block)]

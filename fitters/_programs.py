@@ -135,7 +135,10 @@ class Program:
         """(the arrays of `args`, their program's `_Entry`).  The program of an earlier
         call is found by its residual object (kept alive with the entry, so that its id
         stays its own), the arguments' structure, their non-array leaves and the arrays'
-        shapes and dtypes: no hashing of descriptions per call."""
+        shapes and dtypes: no hashing of descriptions per call.  A residual's fixed
+        colours are inputs too, first (`Residuals.fixed_colours`)."""
+        colours = getattr(residuals, "colour_values", None)
+        args = (colours() if colours else (), *args)
         flat, treedef = jax.tree.flatten(args)
         arrays = [is_array(x) for x in flat]
         leaves = [x for x, a in zip(flat, arrays) if a]
@@ -197,7 +200,8 @@ class Program:
                 print(f"warning: {path}: unreadable ({e}); removed, tracing anew", file=sys.stderr)
 
         def flat(*xs):
-            return self.fn(residuals, *combine(jax.tree.unflatten(treedef, xs), static))
+            colours, *args = combine(jax.tree.unflatten(treedef, xs), static)
+            return self.fn(residuals.with_colours(colours) if colours else residuals, *args)
 
         shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
         exported = jax.export.export(jax.jit(flat))(*shapes)

@@ -254,7 +254,44 @@ def test_the_products_loaded_equal_the_traced(cache):
         np.testing.assert_array_equal(a, c)
     for a, b in zip(jax.tree.leaves(summed), jax.tree.leaves(assembled)):
         np.testing.assert_array_equal(a, b)
-    # A value that is not free is part of the program, so of its key.
-    light = eqx.tree_at(lambda li: li.spot_exponent, s.scene.lights[0], 3.0)
+    # A value that is not free is part of the program, so of its key; the free values'
+    # starts are not.
+    light = eqx.tree_at(lambda li: li.position, s.scene.lights[0], np.array([0.5, 3.0, 1.0, 1.0]))
     other = s.scene.replace(lights=(light, *s.scene.lights[1:]))
     assert fitters.Residuals(other, tuple(params)).key() != residuals.key()
+    light = eqx.tree_at(lambda li: li.spot_exponent, s.scene.lights[0], 3.0)
+    other = s.scene.replace(lights=(light, *s.scene.lights[1:]))
+    assert fitters.Residuals(other, tuple(params)).key() == residuals.key()
+
+
+def test_scenes_that_differ_in_fixed_colours_share_their_programs(cache):
+    """A fixed colour that is not zero is an input of the products' program, not a constant
+    of its code: a scene with other known light colours runs the program traced for the
+    first, and gets its own products from it."""
+    s = data_synth.make("spot_sphere", views=1, size=(24, 24), shading="vertex")
+    params = fitters.free_parameters(s.scene, ["material.diffuse", "material.shininess"])
+    light = eqx.tree_at(lambda li: li.diffuse, s.scene.lights[0], np.array([0.3, 0.9, 0.5]))
+    other = s.scene.replace(lights=(light, *s.scene.lights[1:]))
+    traces = []
+
+    def counted_products(*args):
+        traces.append(1)
+        return gram_blocks.fn(*args)
+
+    products = Program(counted_products)
+    with jax.enable_x64(True):
+        gbufs = invlight.gbuffers(s.scene)
+        for scene in (s.scene, other):
+            residuals = fitters.Residuals(scene, tuple(params))
+            assert "lights.0.diffuse" in [p.name for p in residuals.fixed_colours()]
+            problem = fitters.make_problem(scene, s.images, gbufs)
+            v = jnp.asarray([p.get(scene) for p in params])
+            found = products(residuals, v, problem, jnp.asarray(0.0))
+            direct = jax.jit(residuals.gauss_newton_blocks)(v, problem, jnp.asarray(0.0))
+            for a, b in zip(jax.tree.leaves(found), jax.tree.leaves(direct)):
+                np.testing.assert_array_equal(a, b)
+    assert len(traces) == 1
+    # A colour that is zero stays a constant: the terms it multiplies are not computed.
+    dark = eqx.tree_at(lambda li: li.diffuse, s.scene.lights[0], np.zeros(3))
+    dark = s.scene.replace(lights=(dark, *s.scene.lights[1:]))
+    assert fitters.Residuals(dark, tuple(params)).key() != residuals.key()
