@@ -12,9 +12,11 @@ was kept, compiles it from JAX's cache).
 
 What a trace depends on makes the key (`Program.key`): invlight's and fitters' source,
 the versions of jax, jaxlib and equinox, the backend; the residual's records (the scene's
-material, lights and light model: what is not free is baked into the program), its free
-parameters and loss; and the structure, shapes and dtypes of the arrays.  The same key
-means the same program.  An unreadable entry is removed and traced anew (one warning); a
+material, lights and light model: what is not free is baked into the program, but for
+the colours that are neither free nor zero, which are its first inputs, and the free
+values, whose starts are not in the key: `Residuals.key`), its free parameters and loss;
+and the structure, shapes and dtypes of the arrays.  The same key means the same
+program.  An unreadable entry is removed and traced anew (one warning); a
 folder that cannot be written is only not used.
 
 Compiling (or reading a kept executable) runs on a worker thread (XLA releases the GIL):
