@@ -28,7 +28,14 @@ from invlight import (
 )
 from invlight.pytree import Record, field, is_array, replace
 
-from ._params import COLOUR_FIELDS, Parameter, group_value, jacobian_blocks, records
+from ._params import (
+    COLOUR_FIELDS,
+    Parameter,
+    all_groups,
+    group_value,
+    jacobian_blocks,
+    records,
+)
 
 __all__ = [
     "LOSSES",
@@ -388,11 +395,14 @@ class Residuals(Record):
         so does everything else the shading specialises on (GL's attenuation (1, 0, 0),
         directional lights, cutoff 180): the program's structure."""
         free = {p.group for p in self.params}
-        groups = ["material." + f for f in COLOUR_FIELDS] + ["light_model.ambient"]
-        for i in range(len(self.scene.lights)):
-            groups += [f"lights.{i}.{f}" for f in ("ambient", "diffuse", "specular")]
-        found = (g for g in groups if g not in free and np.any(group_value(self.scene, g)))
-        return tuple(Parameter.named(g) for g in found)
+        colours = (Parameter.named(g) for g in all_groups(self.scene))
+        return tuple(
+            p
+            for p in colours
+            if p.field in COLOUR_FIELDS
+            and p.group not in free
+            and np.any(group_value(self.scene, p.group))
+        )
 
     def colour_values(self) -> tuple[np.ndarray, ...]:
         """The scene's values of `fixed_colours`, float64."""
