@@ -25,6 +25,7 @@ from invlight import (
     prepare,
     shade_basis,
     shade_frames_soa,
+    with_light_geometry,
 )
 from invlight.pytree import Record, field, is_array, replace
 
@@ -226,6 +227,7 @@ def make_problem(
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     f64 = jnp.float64
     frames = prepare(scene, mode, f64, gbufs, keep, device=False)  # (put with the rest)
+    frames = with_light_geometry(frames, scene.lights, scene.light_model)
     root = np.sqrt(np.asarray(weights, np.float64))
     weight = np.repeat(root, [len(o) for o in observed])
     censored = np.concatenate(censored)
@@ -619,10 +621,14 @@ def _slice(chunk: Chunk, at, size: int) -> Chunk:
     cut = lambda x: jax.lax.dynamic_slice_in_dim(x, at, size)  # noqa: E731
     part = lambda v: None if v is None else tuple(cut(x) for x in v)  # noqa: E731
     ortho = chunk.orthographic
+    geometry = None if chunk.geometry is None else tuple(
+        None if g is None else replace(g, arrays={k: cut(x) for k, x in g.arrays.items()})
+        for g in chunk.geometry
+    )  # fmt: skip
     return replace(
         chunk, positions=part(chunk.positions), normals=part(chunk.normals),
         eye=part(chunk.eye), orthographic=cut(ortho) if np.ndim(ortho) else ortho,
-        corners=None, weights=None,
+        corners=None, weights=None, geometry=geometry,
     )  # fmt: skip
 
 

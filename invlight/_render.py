@@ -37,7 +37,7 @@ from ._camera import is_orthographic
 from ._gbuffer import GBuffer, gbuffer
 from ._records import Light, LightModel, Material, is_concrete
 from ._scene import SHADINGS
-from ._shade import _interleave, shade_basis_soa, shade_soa
+from ._shade import _interleave, light_geometry, shade_basis_soa, shade_soa
 from .pytree import Record, combine, field, filter_jit, partition, replace
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "shade_points",
     "gbuffers",
     "light_to_eye",
+    "with_light_geometry",
     "prepare",
     "render",
     "shade_frames",
@@ -73,6 +74,55 @@ class Chunk(Record):
     frame: tuple[tuple[float, ...], ...] = field(static=True)
     corners: tuple[jax.Array, jax.Array, jax.Array] | None = None  # (K,) indices each
     weights: tuple[jax.Array, jax.Array, jax.Array] | None = None  # (K,) barycentrics each
+    # Per light, its geometry at the points (`with_light_geometry`), or None: computed
+    # from the points when shaded.
+    geometry: tuple[LightGeometry | None, ...] | None = None
+
+
+class LightGeometry(Record):
+    """A light's geometry at a chunk's points (`light_geometry`: (M,) arrays by name),
+    for the light it was computed for (static: its position and spot direction in the
+    chunk's frame); shading uses it for that light only."""
+
+    arrays: dict
+    position: tuple[float, ...] = field(static=True)
+    spot_direction: tuple[float, ...] = field(static=True)
+
+    def serves(self, light: Light) -> bool:
+        """Whether `light` (in the chunk's frame) is the one it was computed for."""
+        fixed = is_concrete(light.position) and is_concrete(light.spot_direction)
+        return fixed and (self.position, self.spot_direction) == _light_key(light)
+
+
+def _light_key(light: Light) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    return tuple(np.asarray(light.position, np.float64).tolist()), tuple(
+        np.asarray(light.spot_direction, np.float64).tolist()
+    )
+
+
+def with_light_geometry(frames: Frames, lights, light_model) -> Frames:
+    """`frames` (NumPy, `prepare(..., device=False)`) with each chunk's light geometry:
+    for a fit, whose lights do not move, the part of the shading that depends on the points
+    and the lights' positions alone, computed once (float64) rather than at every
+    evaluation of its products.  A light whose position or direction a fit frees is
+    traced, and `shade_basis` computes its geometry from the points then."""
+    chunks = []
+    for chunk in frames.chunks:
+        moved = _moved(lights, chunk)
+        geometry = tuple(
+            LightGeometry(
+                light_geometry(chunk.positions, chunk.normals, chunk.eye, li, light_model),
+                *_light_key(li),
+            )
+            for li in moved
+        )
+        chunks.append(replace(chunk, geometry=geometry))
+    return replace(frames, chunks=chunks)
+
+
+def _moved(lights, chunk: Chunk):
+    """The lights in the chunk's frame."""
+    return lights if chunk.frame == _IDENTITY else [light_to_eye(li, chunk.frame) for li in lights]
 
 
 class Frames(Record):
@@ -260,7 +310,12 @@ def shade_basis(
 
 
 def _on_chunk(kernel, material, lights, light_model, chunk: Chunk, spot_smoothing, **options):
-    moved = lights if chunk.frame == _IDENTITY else [light_to_eye(li, chunk.frame) for li in lights]
+    moved = _moved(lights, chunk)
+    if chunk.geometry is not None and kernel is shade_basis_soa:
+        options["geometry"] = [
+            g.arrays if g is not None and g.serves(li) else None
+            for g, li in zip(chunk.geometry, moved, strict=True)
+        ]
     return kernel(
         chunk.positions,
         chunk.normals,

@@ -34,7 +34,14 @@ from jax.custom_derivatives import SymbolicZero
 
 from ._records import Light, LightModel, Material, is_concrete
 
-__all__ = ["basis_channel", "basis_colours", "shade", "shade_basis_soa", "shade_soa"]
+__all__ = [
+    "basis_channel",
+    "basis_colours",
+    "light_geometry",
+    "shade",
+    "shade_basis_soa",
+    "shade_soa",
+]
 
 
 def _is_zero(x) -> bool:
@@ -295,10 +302,40 @@ def _colours(material, lights, light_model, orthographic, dtype):
 def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smoothing):
     """One light's per-point factors (N,), one per colour it adds to `basis_colours`: its
     present terms (`_present`) but an ambient one that nothing scales."""
+    if not _lit(material, light, model, orthographic):
+        return []
+    geometry = _geometry(P, n, E, material, light, model, orthographic, dtype)
+    return _factors(geometry, material, light, model, orthographic, dtype, smoothing)
+
+
+def _lit(material, light, model: LightModel, orthographic) -> bool:
+    """Whether the light adds any factor (`_light`)."""
+    terms = _present(material, light)
+    return bool(terms) and (terms != ["ambient"] or any(_scaled(light, model, orthographic)))
+
+
+def _geometry_fields(material, light, model: LightModel, orthographic) -> tuple[str, ...]:
+    """The per-point quantities of the light's geometry that its factors use (`_factors`),
+    in this order: "d" (the distance to a positional light), "cos_spot" (-VP . s),
+    "n_dot_vp" and "n_dot_h" (max(n . h, 0)).  They depend on the points, the eye and the
+    light's position and spot direction only (`light_geometry` computes them once for a
+    fit whose lights do not move)."""
+    if not _lit(material, light, model, orthographic):
+        return ()
     terms = _present(material, light)
     attenuated, spotted = _scaled(light, model, orthographic)
-    if not terms or terms == ["ambient"] and not (attenuated or spotted):
-        return []
+    directional = is_concrete(light.position) and float(np.asarray(light.position)[3]) == 0
+    fields = ["d"] if attenuated and not directional else []
+    fields += ["cos_spot"] if spotted else []
+    fields += ["n_dot_vp"] if "diffuse" in terms or "specular" in terms else []
+    if "specular" in terms and not _is_zero(material.shininess):
+        fields.append("n_dot_h")
+    return tuple(fields)
+
+
+def _geometry(P, n, E, material, light, model: LightModel, orthographic, dtype) -> dict:
+    """`_geometry_fields` of the light at the points (traced)."""
+    fields = _geometry_fields(material, light, model, orthographic)
 
     def c(x):
         return _const(x, dtype)
@@ -316,37 +353,90 @@ def _light(P, n, E, material, light, model: LightModel, orthographic, dtype, smo
         # scalars broadcast against the positional branch's (N,) arrays.
         return _direction(xyz, dtype), np.zeros((), dtype)
 
-    is_directional = light.position[3] == 0
-    VP, d = _choose(is_directional, directional, positional)
+    VP, d = _choose(light.position[3] == 0, directional, positional)
+    out = {"d": d}
+    if "cos_spot" in fields:
+        # The spotlight applies to directional lights too (the spec's VP is their
+        # direction; Mesa, the reference, does the same).
+        out["cos_spot"] = -_dot(VP, _direction(tuple(c(light.spot_direction)), dtype))
+    if "n_dot_vp" in fields:
+        out["n_dot_vp"] = _dot(n, VP)
+    if "n_dot_h" in fields:
+        h, _ = _normalize(tuple(VP[i] + E[i] for i in range(3)))
+        out["n_dot_h"] = jnp.maximum(_dot(n, h), 0)
+    return out
 
+
+def _factors(g: dict, material, light, model: LightModel, orthographic, dtype, smoothing):
+    """`_light`'s factors from the light's geometry `g` (`_geometry`, or `light_geometry`'s
+    arrays)."""
+    terms = _present(material, light)
+    attenuated, spotted = _scaled(light, model, orthographic)
+
+    def c(x):
+        return _const(x, dtype)
+
+    is_directional = light.position[3] == 0
     scale = None
     if attenuated:
         one = jnp.ones((), dtype)
+        d = g.get("d", np.zeros((), dtype))
         scale = _choose(is_directional, lambda: one, lambda: _attenuation(c(light.attenuation), d))
         seed_rule = _seed_rule(model, orthographic)
         if seed_rule is not False:
             scale = jnp.where(seed_rule, 1, scale)
     if spotted:
-        # The spotlight applies to directional lights too (the spec's VP is their
-        # direction; Mesa, the reference, does the same).
-        axis = lambda: _direction(tuple(c(light.spot_direction)), dtype)  # noqa: E731
-        scale = _times(scale, _spot(lambda: -_dot(VP, axis()), light, dtype, smoothing))
+        scale = _times(scale, _spot(lambda: g["cos_spot"], light, dtype, smoothing))
 
     factors = [scale] if "ambient" in terms and scale is not None else []
-    if "diffuse" in terms or "specular" in terms:
-        n_dot_vp = _dot(n, VP)
     if "diffuse" in terms:
-        factors.append(_times(scale, jnp.maximum(n_dot_vp, 0)))
+        factors.append(_times(scale, jnp.maximum(g["n_dot_vp"], 0)))
     if "specular" in terms:
-        lit = n_dot_vp > 0
+        lit = g["n_dot_vp"] > 0
         if _is_zero(material.shininess):
             highlight = jnp.where(lit, 1, 0).astype(dtype)
         else:
-            h, _ = _normalize(tuple(VP[i] + E[i] for i in range(3)))
-            n_dot_h = jnp.maximum(_dot(n, h), 0)
-            highlight = jnp.where(lit, _pow(n_dot_h, c(material.shininess)), 0)
+            highlight = jnp.where(lit, _pow(g["n_dot_h"], c(material.shininess)), 0)
         factors.append(_times(scale, highlight))
     return factors
+
+
+def light_geometry(P, n, eye, light, model: LightModel) -> dict:
+    """Every field of `_geometry_fields` ("d" for a positional light only) of a light
+    whose position and spot direction are concrete, at the points P, normals n and eye
+    vectors `eye` (tuples of (N,) arrays, or None: GL's), in NumPy, float64: what
+    `_geometry` computes, once.  A fit's lights do not move, so its products take their
+    geometry as inputs rather than computing it at every evaluation (`shade_basis_soa`'s
+    `geometry`); every field, whatever the material: a colour a fit frees may be zero at
+    its start."""
+    f64 = lambda v: np.asarray(v, np.float64)  # noqa: E731
+    P, n = np.stack([f64(x) for x in P]), np.stack([f64(x) for x in n])  # (3, N)
+    if eye is not None:
+        E = np.stack([f64(x) for x in eye])
+    elif model.local_viewer:
+        E = _unit_np(-P)[0]
+    else:
+        E = np.array([0.0, 0.0, 1.0])[:, None]
+    position = f64(light.position)
+    if position[3] == 0:
+        VP, d = _normalize_np(position[:3])[:, None], None
+    else:
+        VP, d = _unit_np(position[:3, None] * (1 / position[3]) - P)
+    out = {} if d is None else {"d": d}
+    out["cos_spot"] = -np.sum(VP * _normalize_np(f64(light.spot_direction))[:, None], axis=0)
+    out["n_dot_vp"] = np.sum(n * VP, axis=0)
+    out["n_dot_h"] = np.maximum(np.sum(n * _unit_np(VP + E)[0], axis=0), 0)
+    size = P.shape[1]
+    return {k: np.ascontiguousarray(np.broadcast_to(v, (size,))) for k, v in out.items()}
+
+
+def _unit_np(v):
+    """(v / |v|, |v|) of vectors v (3, N) in NumPy: `_normalize` (the zero vector and
+    those below the smallest normal float map to 0)."""
+    length = np.sqrt(np.sum(v * v, axis=0))
+    nonzero = np.max(np.abs(v), axis=0) > np.finfo(np.float64).tiny
+    safe = np.where(nonzero, length, 1)
+    return np.where(nonzero, v / safe, 0), np.where(nonzero, length, 0)
 
 
 BLOCK = 2048  # points per block of the blocked evaluation (see `shade_soa`)
@@ -467,6 +557,7 @@ def shade_basis_soa(
     eye=None,
     dtype=None,
     channels: bool = False,
+    geometry=None,
 ):
     """The colour `shade_soa` gives, split into what the colours multiply:
     (constant (3,), colours (T, 3), factors: T arrays (N,)) with each channel k
@@ -478,17 +569,26 @@ def shade_basis_soa(
     the ambient terms no factor scales; neither depends on the points, and the colours
     enter nowhere else: the basis images of the colours' Jacobian, from one pass.
     `channels`: also the colour itself, as `shade_soa` gives it (r, g, b), from the same
-    pass: (constant, colours, factors, channels).  Arguments as for `shade_soa`."""
+    pass: (constant, colours, factors, channels).  `geometry`: per light, its geometry at
+    the points (a dict of (N,) arrays: `light_geometry`), or None where it is computed
+    here.  Arguments as for `shade_soa`."""
     dtype, arrays, per_point, size = _soa_inputs(P, n, eye, orthographic, dtype)
+    geometry = [None] * len(lights) if geometry is None else list(geometry)
+    given = [(j, sorted(g)) for j, g in enumerate(geometry) if g is not None]
+    inputs = len(arrays)
+    arrays = arrays + [jnp.asarray(geometry[j][k], dtype) for j, keys in given for k in keys]
 
     constant, colours = basis_colours(
         material, lights, light_model, orthographic=orthographic, dtype=dtype
     )
 
     def block(*xs):
-        P, n, E, ortho = _unpack(xs, eye, orthographic, per_point)
+        P, n, E, ortho = _unpack(xs[:inputs], eye, orthographic, per_point)
+        parts, rest = list(geometry), iter(xs[inputs:])
+        for j, keys in given:
+            parts[j] = {k: next(rest) for k in keys}
         constant, scaled = _terms(
-            P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing
+            P, n, E, ortho, material, lights, light_model, dtype, spot_smoothing, parts
         )
         factors = tuple(jnp.broadcast_to(f, xs[0].shape) for f, _ in scaled)
         if not channels:
@@ -574,9 +674,12 @@ def _shade_rows(P, n, E, orthographic, material, lights, light_model, dtype, spo
     return jnp.broadcast_to(value, (jnp.shape(P[0])[0], 3))
 
 
-def _terms(P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing):
+def _terms(
+    P, n, E, orthographic, material, lights, light_model, dtype, spot_smoothing, geometry=None
+):
     """(constant (3,), [(factor, colour (3,)), ...]): the colour is constant + the sum of
-    factor * colour, each factor per point."""
+    factor * colour, each factor per point; a light's `geometry` given (not None) is not
+    computed from the points."""
     constant, colours = _colours(material, lights, light_model, orthographic, dtype)
     if E is None:
         if light_model.local_viewer:
@@ -584,10 +687,13 @@ def _terms(P, n, E, orthographic, material, lights, light_model, dtype, spot_smo
         else:
             E = (jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.ones((), dtype))
     factors = []
-    for light in lights:
-        factors += _light(
-            P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing
-        )
+    for light, g in zip(lights, geometry or [None] * len(lights), strict=True):
+        if g is None:
+            factors += _light(
+                P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing
+            )
+        elif _lit(material, light, light_model, orthographic):
+            factors += _factors(g, material, light, light_model, orthographic, dtype, spot_smoothing)
     return constant, list(zip(factors, colours, strict=True))
 
 

@@ -12,6 +12,7 @@ import pytest
 import data_synth
 import fitters
 import invlight
+from invlight.pytree import replace
 
 
 def _case(preset, shading, clipped=None, subsample=1.0, loss="linear"):
@@ -109,3 +110,38 @@ def test_a_float32_problem_is_the_float64_one_rounded(shading):
             assert x.dtype == y.dtype
             np.testing.assert_array_equal(x, y)
     assert floats > 10
+
+
+@pytest.mark.parametrize(
+    "preset, shading",
+    [
+        ("torus_points", "fragment"),  # three positional lights
+        ("directional_emissive", "vertex"),  # a directional light
+        ("orthographic", "fragment"),  # orthographic and perspective views, unattenuated
+        ("vertex_gl", "vertex"),  # GL's clamp, two lights
+    ],
+)
+def test_the_light_geometry_computed_once_is_the_one_computed_in_the_shading(preset, shading):
+    # A fit's problem holds its lights' geometry, computed once on the host
+    # (`invlight.with_light_geometry`); the products shade from it.  They must be those
+    # shaded from the points themselves, and a light whose position is free (traced)
+    # must have its geometry computed in the shading.
+    s = data_synth.make(preset, views=2, size=(28, 28), seed=1, shading=shading)
+    scene = s.scene
+    views = list(scene.views)  # a non-rigid view: a chunk of its own, in eye space
+    views[1] = dataclasses.replace(views[1], view=np.diag([1.2, 0.9, 1.0, 1.0]) @ views[1].view)
+    scene = scene.replace(views=tuple(views))
+    params = fitters.free_parameters(scene)
+    with jax.enable_x64(True):
+        problem = fitters.make_problem(scene, s.images, invlight.gbuffers(scene))
+        assert all(c.geometry is not None for c in problem.frames.chunks)
+        chunks = [replace(c, geometry=None) for c in problem.frames.chunks]
+        bare = replace(problem, frames=replace(problem.frames, chunks=chunks))
+        for free in (params, [*params, *fitters.free_parameters(scene, ["lights.0.position"])]):
+            residuals = fitters.Residuals(scene, tuple(free))
+            v = jnp.asarray([p.get(s.truth) for p in free]) * 1.03
+            given = jax.jit(residuals.gauss_newton)(v, problem)
+            shaded = jax.jit(residuals.gauss_newton)(v, bare)
+            for a, b in zip(jax.tree.leaves(given), jax.tree.leaves(shaded)):
+                a, b = np.asarray(a), np.asarray(b)
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14 * np.abs(b).max())
