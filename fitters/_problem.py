@@ -575,6 +575,7 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
 
 
 POINT_BLOCK = 2048  # points per block of the nonlinear tangents (in cache: invlight's BLOCK)
+_MOVING = ("position", "spot_direction")  # a light's fields that move its geometry
 
 
 def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
@@ -582,6 +583,11 @@ def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
     tangents (q, M) of the values `rest`), a block of points at a time: the loop carries
     plain arrays, each block differentiated inside it (not a loop differentiated, which
     JAX traces twice to find which of its carries have tangents)."""
+    if chunk.geometry is not None and not any(p.field in _MOVING for p in res.params):
+        # The lights' geometry given (none moves): the tangents of the whole chunk at once.
+        shade = lambda *r: shade_basis(*r, chunk, spot_smoothing, channels=True)  # noqa: E731
+        primal, tangents = _row_tangents(res, values, rest, shade)
+        return primal, list(tangents)
     size = chunk.positions[0].shape[0]
     block = min(size, POINT_BLOCK)
 

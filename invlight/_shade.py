@@ -596,7 +596,15 @@ def shade_basis_soa(
         return factors + _channels(constant, scaled, light_model, xs[0].shape)
 
     T = colours.shape[0]
-    out = tuple(_blocked(block, arrays, size)) if T or channels else ()
+    if not (T or channels):
+        out = ()
+    elif lights and all(g is not None for g in geometry):
+        # Every light's geometry given: a point's work is a few products and powers, with
+        # no intermediate worth keeping in cache, so no blocks (and no loop for a caller's
+        # derivatives to trace twice).
+        out = tuple(block(*arrays))
+    else:
+        out = tuple(_blocked(block, arrays, size))
     return (constant, colours, out[:T], out[T:]) if channels else (constant, colours, out)
 
 
@@ -693,7 +701,8 @@ def _terms(
                 P, n, E, material, light, light_model, orthographic, dtype, spot_smoothing
             )
         elif _lit(material, light, light_model, orthographic):
-            factors += _factors(g, material, light, light_model, orthographic, dtype, spot_smoothing)
+            model, smoothing = light_model, spot_smoothing
+            factors += _factors(g, material, light, model, orthographic, dtype, smoothing)
     return constant, list(zip(factors, colours, strict=True))
 
 

@@ -29,12 +29,19 @@ dask = pytest.importorskip("dask")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _make(folder: Path, preset="directional_emissive", seed=0, ambient=None, size=(32, 32)):
+def _make(folder: Path, preset="directional_emissive", seed=0, own=None, size=(32, 32)):
+    """A set; with `own` (degrees), compiled code of its own: the fill light (the second,
+    directional) becomes a spotlight of that cutoff pointing along its light, so that its
+    cone holds the whole scene and the images are the same, but the cutoff is a constant
+    of the products' code (a light's geometry and a fixed colour are its inputs)."""
     s = data_synth.make(preset, size=size, views=2, seed=seed)
     path = s.write(folder)
-    if ambient is not None:  # a non-free value of its own: code not shared with other sets
+    if own is not None:
         data = json.loads(path.read_text())
-        data["light_model"]["ambient"] = [ambient] * 3
+        fill = data["lights"][1]
+        assert fill["position"][3] == 0
+        fill["spot_direction"] = [-x for x in fill["position"][:3]]
+        fill["spot_cutoff"] = own
         path.write_text(json.dumps(data, indent=1))
     return path
 
@@ -53,13 +60,23 @@ def sets(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def cluster():
+def cluster(tmp_path_factory):
     from fitters._many import _LOCAL_CONFIG, _NO_DASHBOARD  # the embedded cluster's
 
-    with dask.config.set(_LOCAL_CONFIG):
-        c = distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, silence_logs=50, **_NO_DASHBOARD
-        )
+    # The workers' own cache (which they inherit the folder of) empty: a set of code of
+    # its own (`_make`'s `own`) compiles, as the tests that kill a worker mid-fit need.
+    saved = os.environ.get("INVLIGHT_CACHE_DIR")
+    os.environ["INVLIGHT_CACHE_DIR"] = str(tmp_path_factory.mktemp("worker-cache"))
+    try:
+        with dask.config.set(_LOCAL_CONFIG):
+            c = distributed.LocalCluster(
+                n_workers=2, threads_per_worker=1, processes=True, silence_logs=50, **_NO_DASHBOARD
+            )
+    finally:
+        if saved is None:
+            del os.environ["INVLIGHT_CACHE_DIR"]
+        else:
+            os.environ["INVLIGHT_CACHE_DIR"] = saved
     client = distributed.Client(c)
     yield client
     client.close()
@@ -144,7 +161,7 @@ def _fit_while_killing(client, scene, name, times):
 
 def test_a_killed_worker_has_its_set_retried(cluster, tmp_path):
     # A set of its own key, so that it has to compile: it is surely running when killed.
-    scene = _make(tmp_path / "slow", ambient=0.21)
+    scene = _make(tmp_path / "slow", own=61.0)
     killed, results = _fit_while_killing(cluster, scene, "slow", times=1)
     assert len(killed) == 1
     [(_, r)] = results
@@ -154,7 +171,7 @@ def test_a_killed_worker_has_its_set_retried(cluster, tmp_path):
 
 @pytest.mark.slow
 def test_a_set_whose_worker_dies_twice_is_reported(cluster, tmp_path):
-    scene = _make(tmp_path / "doomed", ambient=0.23)
+    scene = _make(tmp_path / "doomed", own=62.0)
     killed, results = _fit_while_killing(cluster, scene, "doomed", times=2)
     assert len(killed) == 2
     [(_, r)] = results
@@ -165,7 +182,7 @@ def test_a_set_whose_worker_dies_twice_is_reported(cluster, tmp_path):
 def test_ctrl_c_keeps_finished_fits_and_resume_does_the_rest(cluster, tmp_path):
     root = tmp_path / "sets"
     for i in range(6):  # each its own compiled code (~seconds): Ctrl-C comes mid-run
-        _make(root / f"s{i}", seed=i, ambient=0.1 + 0.02 * i)
+        _make(root / f"s{i}", seed=i, own=63.0 + i)
     out = tmp_path / "out"
     argv = ["fit", str(root), "--out", str(out), "--scheduler", cluster.scheduler_info()["address"]]
     proc = subprocess.Popen(
@@ -220,7 +237,7 @@ def _cache_entries(folder: Path) -> set[str]:
 
 def test_workers_keep_compiled_code_in_the_cache_for_the_next_run(tmp_path):
     # Fresh clusters (one worker each): the workers' cache is made once per process.
-    scene = _make(tmp_path / "cached", ambient=0.27)  # code of its own: compiled here
+    scene = _make(tmp_path / "cached", own=70.0)  # code of its own: compiled here
     cache = tmp_path / "xla"
     [(_, first)] = fitters.fit_many([scene], jobs=1, compilation_cache=cache)
     assert isinstance(first, fitters.SetFit) and first.converged, first
@@ -236,7 +253,7 @@ def test_no_cache_reaches_the_workers(tmp_path, monkeypatch):
     cache = tmp_path / "xla"
     monkeypatch.setenv("INVLIGHT_CACHE_DIR", str(cache))  # the local workers inherit it
     root = tmp_path / "sets"
-    _make(root / "a", ambient=0.29)
+    _make(root / "a", own=71.0)
     argv = ["fit", str(root), "--jobs", "1", "--quiet", "--out"]
     assert main([*argv, str(tmp_path / "out1"), "--no-cache"]) == 0
     assert not cache.exists()
