@@ -249,13 +249,19 @@ def make_problem(
 def in_precision(problem: Problem, dtype) -> Problem:
     """`problem` with its floating arrays in `dtype` (how `make_problem` builds one in a
     precision other than float64, and how a fit makes its float32 levels from the float64
-    ones it also needs, without building them again)."""
+    ones it also needs, without building them again).  Below float64 the lights' geometry
+    is left out, and shaded from the points as the precision computes it: a float32 solve
+    from the float64 geometry rounded took another path through an ill-conditioned case
+    (k2 = 50, `tests/test_fit_extremes.py`) and stopped at k0 = 0.0011 instead of 0.5."""
     dtype = jax.dtypes.canonicalize_dtype(dtype)
 
     def convert(x):
         floating = is_array(x) and np.issubdtype(x.dtype, np.floating)
         return np.asarray(x).astype(dtype) if floating else x
 
+    if dtype != jax.dtypes.canonicalize_dtype(jnp.float64):
+        chunks = [replace(c, geometry=None) for c in problem.frames.chunks]
+        problem = replace(problem, frames=replace(problem.frames, chunks=chunks))
     return on_device(jax.tree.map(convert, problem))
 
 
@@ -576,19 +582,26 @@ def _point_rows(res: Residuals, values, problem: Problem, spot_smoothing, blocks
 
 POINT_BLOCK = 2048  # points per block of the nonlinear tangents (in cache: invlight's BLOCK)
 _MOVING = ("position", "spot_direction")  # a light's fields that move its geometry
+# Points up to which a chunk whose lights' geometry is given is differentiated at once,
+# not a block at a time: its linearisation keeps ~20 values per point in memory.
+WHOLE_CHUNK = 1 << 20
 
 
 def _rest_tangents(res: Residuals, values, rest, chunk: Chunk, spot_smoothing):
     """(shade_basis(..., channels=True) of the chunk at `values`, and per channel the
     tangents (q, M) of the values `rest`), a block of points at a time: the loop carries
     plain arrays, each block differentiated inside it (not a loop differentiated, which
-    JAX traces twice to find which of its carries have tangents)."""
-    if chunk.geometry is not None and not any(p.field in _MOVING for p in res.params):
+    JAX traces twice to find which of its carries have tangents).  With the lights'
+    geometry given (`invlight.with_light_geometry`: no light moves), a point's shading is
+    a few products and powers, and a chunk of up to WHOLE_CHUNK points is differentiated
+    at once: the loop's writes cost more than cache saves."""
+    size = chunk.positions[0].shape[0]
+    given = chunk.geometry is not None and not any(p.field in _MOVING for p in res.params)
+    if given and size <= WHOLE_CHUNK:
         # The lights' geometry given (none moves): the tangents of the whole chunk at once.
         shade = lambda *r: shade_basis(*r, chunk, spot_smoothing, channels=True)  # noqa: E731
         primal, tangents = _row_tangents(res, values, rest, shade)
         return primal, list(tangents)
-    size = chunk.positions[0].shape[0]
     block = min(size, POINT_BLOCK)
 
     def one(sub):

@@ -73,12 +73,10 @@ def test_a_float32_fit_ends_at_the_float64_solution(spot, monkeypatch):
     unrefined = fitters.fit(spot.scene, list(spot.images), dtype="float32")
 
     assert error(unrefined) > 1e-4  # (4.7e-4; the step: 2.8e-7, its square's size)
-    # A float32 solve stops within about its rtol (1e-6) of the float64 solution, where
-    # the refinement's step would move no value by more than that (1.0e-6 here).
-    assert error(narrow) < error(unrefined) / 100 and error(plain) < 2e-6
+    assert error(narrow) < error(unrefined) / 100 and error(plain) < 1e-6
     for result in (plain, narrow):
         for a, b in zip(result.parameters, wide.parameters):
-            assert a["value"] == pytest.approx(b["value"], rel=2e-6, abs=1e-9), a["name"]
+            assert a["value"] == pytest.approx(b["value"], rel=1e-6, abs=1e-9), a["name"]
     assert narrow.stats.rmse < unrefined.stats.rmse
 
 

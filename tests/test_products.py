@@ -70,13 +70,16 @@ def test_products_equal_the_jacobians(preset, shading, clipped, subsample, loss)
 @pytest.mark.parametrize("shading", [pytest.param("fragment", marks=pytest.mark.slow), "vertex"])
 def test_products_blocked_equal_unblocked(shading, monkeypatch):
     # The nonlinear tangents a block of points at a time (`_rest_tangents`), blocks that
-    # do not divide the points (the last one overlaps the one before), against one block.
+    # do not divide the points (the last one overlaps the one before), against one block
+    # and against the whole chunk at once (the lights' geometry given, as a fit's is).
     import fitters._problem as products
 
     with jax.enable_x64(True):
         residuals, values, problem = _case("spot_sphere", shading)
+        assert problem.frames.chunks[0].geometry is not None
         points = problem.frames.chunks[0].positions[0].shape[0]
         whole = jax.jit(residuals.gauss_newton)(values, problem)
+        monkeypatch.setattr(products, "WHOLE_CHUNK", 0)
         monkeypatch.setattr(products, "POINT_BLOCK", 97)
         assert points > 3 * 97 and points % 97
         blocked = jax.jit(residuals.gauss_newton)(values, problem)
@@ -88,12 +91,17 @@ def test_products_blocked_equal_unblocked(shading, monkeypatch):
 def test_a_float32_problem_is_the_float64_one_rounded(shading):
     # make_problem builds in float64 and converts (fitters._problem.in_precision), and a
     # fit makes its float32 levels by converting the float64 problems it also needs: one
-    # built in float32 must be the float64 one rounded, array by array.
+    # built in float32 must be the float64 one rounded, array by array, but for the
+    # lights' geometry, which a float32 problem leaves to the shading.
     s = data_synth.make("vertex_gl", views=2, size=(28, 28), seed=1, shading=shading)
     gbufs = invlight.gbuffers(s.scene)
     with jax.enable_x64(True):
         wide = fitters.make_problem(s.scene, s.images, gbufs, subsample=0.5)
         narrow = fitters.make_problem(s.scene, s.images, gbufs, dtype=jnp.float32, subsample=0.5)
+    assert all(c.geometry is not None for c in wide.frames.chunks)
+    assert all(c.geometry is None for c in narrow.frames.chunks)
+    chunks = [replace(c, geometry=None) for c in wide.frames.chunks]
+    wide = replace(wide, frames=replace(wide.frames, chunks=chunks))
     (a, tree_a), (b, tree_b) = jax.tree.flatten(wide), jax.tree.flatten(narrow)
     assert tree_a == tree_b
     floats = 0
@@ -116,9 +124,10 @@ def test_a_float32_problem_is_the_float64_one_rounded(shading):
     "preset, shading",
     [
         ("torus_points", "fragment"),  # three positional lights
-        ("directional_emissive", "vertex"),  # a directional light
-        ("orthographic", "fragment"),  # orthographic and perspective views, unattenuated
         ("vertex_gl", "vertex"),  # GL's clamp, two lights
+        # (~14 s each of the default run: in the slow set)
+        pytest.param("directional_emissive", "vertex", marks=pytest.mark.slow),  # directional
+        pytest.param("orthographic", "fragment", marks=pytest.mark.slow),  # mixed, unattenuated
     ],
 )
 def test_the_light_geometry_computed_once_is_the_one_computed_in_the_shading(preset, shading):
