@@ -314,28 +314,16 @@ def _lit(material, light, model: LightModel, orthographic) -> bool:
     return bool(terms) and (terms != ["ambient"] or any(_scaled(light, model, orthographic)))
 
 
-def _geometry_fields(material, light, model: LightModel, orthographic) -> tuple[str, ...]:
-    """The per-point quantities of the light's geometry that its factors use (`_factors`),
-    in this order: "d" (the distance to a positional light), "cos_spot" (-VP . s),
-    "n_dot_vp" and "n_dot_h" (max(n . h, 0)).  They depend on the points, the eye and the
-    light's position and spot direction only (`light_geometry` computes them once for a
-    fit whose lights do not move)."""
-    if not _lit(material, light, model, orthographic):
-        return ()
-    terms = _present(material, light)
-    attenuated, spotted = _scaled(light, model, orthographic)
-    directional = is_concrete(light.position) and float(np.asarray(light.position)[3]) == 0
-    fields = ["d"] if attenuated and not directional else []
-    fields += ["cos_spot"] if spotted else []
-    fields += ["n_dot_vp"] if "diffuse" in terms or "specular" in terms else []
-    if "specular" in terms and not _is_zero(material.shininess):
-        fields.append("n_dot_h")
-    return tuple(fields)
-
-
 def _geometry(P, n, E, material, light, model: LightModel, orthographic, dtype) -> dict:
-    """`_geometry_fields` of the light at the points (traced)."""
-    fields = _geometry_fields(material, light, model, orthographic)
+    """The per-point quantities of the light's geometry that its factors use (`_factors`),
+    traced: "d" (the distance to a positional light), "cos_spot" (-VP . s), "n_dot_vp"
+    and "n_dot_h" (max(n . h, 0)), the last three where its terms need them.  They depend
+    on the points, the eye and the light's position and spot direction only
+    (`light_geometry` computes them once for a fit whose lights do not move)."""
+    terms = _present(material, light)
+    spotted = _scaled(light, model, orthographic)[1]
+    reflects = "diffuse" in terms or "specular" in terms
+    highlight = "specular" in terms and not _is_zero(material.shininess)
 
     def c(x):
         return _const(x, dtype)
@@ -355,13 +343,13 @@ def _geometry(P, n, E, material, light, model: LightModel, orthographic, dtype) 
 
     VP, d = _choose(light.position[3] == 0, directional, positional)
     out = {"d": d}
-    if "cos_spot" in fields:
+    if spotted:
         # The spotlight applies to directional lights too (the spec's VP is their
         # direction; Mesa, the reference, does the same).
         out["cos_spot"] = -_dot(VP, _direction(tuple(c(light.spot_direction)), dtype))
-    if "n_dot_vp" in fields:
+    if reflects:
         out["n_dot_vp"] = _dot(n, VP)
-    if "n_dot_h" in fields:
+    if highlight:
         h, _ = _normalize(tuple(VP[i] + E[i] for i in range(3)))
         out["n_dot_h"] = jnp.maximum(_dot(n, h), 0)
     return out
@@ -402,7 +390,7 @@ def _factors(g: dict, material, light, model: LightModel, orthographic, dtype, s
 
 
 def light_geometry(P, n, eye, light, model: LightModel) -> dict:
-    """Every field of `_geometry_fields` ("d" for a positional light only) of a light
+    """Every quantity of `_geometry` ("d" for a positional light only) of a light
     whose position and spot direction are concrete, at the points P, normals n and eye
     vectors `eye` (tuples of (N,) arrays, or None: GL's), in NumPy, float64: what
     `_geometry` computes, once.  A fit's lights do not move, so its products take their
