@@ -26,6 +26,7 @@ from invlight import (
     shade_basis,
     shade_frames_soa,
     with_light_geometry,
+    without_light_geometry,
 )
 from invlight.pytree import Record, field, is_array, replace
 
@@ -227,7 +228,9 @@ def make_problem(
         raise InvlightError("views: no pixel of any view sees the mesh; nothing to fit")
     f64 = jnp.float64
     frames = prepare(scene, mode, f64, gbufs, keep, device=False)  # (put with the rest)
-    frames = with_light_geometry(frames, scene.lights, scene.light_model)
+    wide = jax.dtypes.canonicalize_dtype(dtype) == jax.dtypes.canonicalize_dtype(f64)
+    if wide:  # (`in_precision` leaves it out of a narrower problem)
+        frames = with_light_geometry(frames, scene.lights, scene.light_model)
     root = np.sqrt(np.asarray(weights, np.float64))
     weight = np.repeat(root, [len(o) for o in observed])
     censored = np.concatenate(censored)
@@ -241,7 +244,7 @@ def make_problem(
         pixels,
         pairs,
     )
-    if jax.dtypes.canonicalize_dtype(dtype) != jax.dtypes.canonicalize_dtype(f64):
+    if not wide:
         return in_precision(problem, dtype)
     return on_device(problem)
 
@@ -260,8 +263,7 @@ def in_precision(problem: Problem, dtype) -> Problem:
         return np.asarray(x).astype(dtype) if floating else x
 
     if dtype != jax.dtypes.canonicalize_dtype(jnp.float64):
-        chunks = [replace(c, geometry=None) for c in problem.frames.chunks]
-        problem = replace(problem, frames=replace(problem.frames, chunks=chunks))
+        problem = replace(problem, frames=without_light_geometry(problem.frames))
     return on_device(jax.tree.map(convert, problem))
 
 

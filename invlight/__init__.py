@@ -36,6 +36,7 @@ from ._render import shade_frames as shade_frames
 from ._render import shade_frames_soa as shade_frames_soa
 from ._render import shade_points as shade_points
 from ._render import with_light_geometry as with_light_geometry
+from ._render import without_light_geometry as without_light_geometry
 from ._scene import FREE_FIELDS as FREE_FIELDS
 from ._scene import SHADINGS as SHADINGS
 from ._scene import Scene as Scene

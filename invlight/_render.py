@@ -49,6 +49,7 @@ __all__ = [
     "gbuffers",
     "light_to_eye",
     "with_light_geometry",
+    "without_light_geometry",
     "prepare",
     "render",
     "shade_frames",
@@ -118,6 +119,11 @@ def with_light_geometry(frames: Frames, lights, light_model) -> Frames:
         )
         chunks.append(replace(chunk, geometry=geometry))
     return replace(frames, chunks=chunks)
+
+
+def without_light_geometry(frames: Frames) -> Frames:
+    """`frames` with no light geometry: every light shaded from the points."""
+    return replace(frames, chunks=[replace(c, geometry=None) for c in frames.chunks])
 
 
 def _moved(lights, chunk: Chunk):

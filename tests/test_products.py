@@ -100,8 +100,7 @@ def test_a_float32_problem_is_the_float64_one_rounded(shading):
         narrow = fitters.make_problem(s.scene, s.images, gbufs, dtype=jnp.float32, subsample=0.5)
     assert all(c.geometry is not None for c in wide.frames.chunks)
     assert all(c.geometry is None for c in narrow.frames.chunks)
-    chunks = [replace(c, geometry=None) for c in wide.frames.chunks]
-    wide = replace(wide, frames=replace(wide.frames, chunks=chunks))
+    wide = replace(wide, frames=invlight.without_light_geometry(wide.frames))
     (a, tree_a), (b, tree_b) = jax.tree.flatten(wide), jax.tree.flatten(narrow)
     assert tree_a == tree_b
     floats = 0
@@ -144,8 +143,7 @@ def test_the_light_geometry_computed_once_is_the_one_computed_in_the_shading(pre
     with jax.enable_x64(True):
         problem = fitters.make_problem(scene, s.images, invlight.gbuffers(scene))
         assert all(c.geometry is not None for c in problem.frames.chunks)
-        chunks = [replace(c, geometry=None) for c in problem.frames.chunks]
-        bare = replace(problem, frames=replace(problem.frames, chunks=chunks))
+        bare = replace(problem, frames=invlight.without_light_geometry(problem.frames))
         for free in (params, [*params, *fitters.free_parameters(scene, ["lights.0.position"])]):
             residuals = fitters.Residuals(scene, tuple(free))
             v = jnp.asarray([p.get(s.truth) for p in free]) * 1.03
