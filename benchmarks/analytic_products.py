@@ -112,7 +112,6 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     import fitters
-    from fitters._analysis import value_gram
 
     case = Cases().get(args.views, args.size, free="no-cutoff")
     scene = case.scene
@@ -136,7 +135,8 @@ def main(argv=None) -> None:
     products.lower(jnp.asarray(values), geo, problem.observed).compile()
     compile_s = time.perf_counter() - t0
     Gs, gs, rs = jax.block_until_ready(products(jnp.asarray(values), geo, problem.observed))
-    G, g, r = value_gram(residuals, values, problem, np.asarray(0.0))
+    fits = jax.jit(residuals.gauss_newton)  # (GL's exact edge: no spot smoothing)
+    G, g, r = (np.asarray(x) for x in fits(jnp.asarray(values), problem))
     Ga, ga = np.zeros((14, 14)), np.zeros(14)
     for c in range(3):
         index = [c, 3 + c, 6 + c, 9, 10, 11, 12, 13]
@@ -160,8 +160,9 @@ def main(argv=None) -> None:
 
     for k in range(args.rounds):
         mine = median_ms(lambda v: products(jnp.asarray(v), geo, problem.observed))
-        fits = median_ms(lambda v: value_gram(residuals, v, problem, np.asarray(0.0)))
-        print(f"round {k}: hand-written {mine:.2f} ms, the fit's {fits:.2f} ms: {fits / mine:.2f}x")
+        theirs = median_ms(lambda v: fits(jnp.asarray(v), problem))
+        ratio = theirs / mine
+        print(f"round {k}: hand-written {mine:.2f} ms, the fit's {theirs:.2f} ms: {ratio:.2f}x")
 
 
 if __name__ == "__main__":
