@@ -166,21 +166,32 @@ class Assessment:
 def _local_sigma(r: np.ndarray, pixel: np.ndarray, width: int) -> float | None:
     """Noise sigma from differences of horizontally and vertically neighbouring residuals
     (both non-zero: an exact 0 is a censored channel), trimmed of the largest 5%."""
-    pixel = np.asarray(pixel)
-    # The right-hand neighbour is the next covered pixel (they are ascending) when it is the
-    # next column of the same row; the one below is found by a search.
-    right = np.flatnonzero((pixel[1:] == pixel[:-1] + 1) & (pixel[:-1] % width != width - 1))
-    below = np.minimum(np.searchsorted(pixel, pixel + width), len(pixel) - 1)
-    above = np.flatnonzero(pixel[below] == pixel + width)
-    # Rows by a take, not by mask or fancy index: 4x faster over (K, 3).
-    a = np.take(r, np.concatenate([right, above]), axis=0)
-    b = np.take(r, np.concatenate([right + 1, below[above]]), axis=0)
-    d2 = (a - b)[(a != 0) & (b != 0)] ** 2
+    R = _in_box(r, *_box(pixel, width))  # (an uncovered pixel is 0: no difference with it)
+    nonzero = R != 0
+    across = (R[:, 1:] - R[:, :-1])[nonzero[:, 1:] & nonzero[:, :-1]]
+    down = (R[1:] - R[:-1])[nonzero[1:] & nonzero[:-1]]
+    d2 = np.concatenate([across, down]) ** 2
     if d2.size < 16:
         return None
     cut = _quantiles(d2, [_TRIM])[0]
     kept = d2[d2 <= cut]
     return float(np.sqrt(np.mean(kept) / (2.0 * _TRIMMED_FRACTION)))
+
+
+def _box(pixel, width: int) -> tuple[np.ndarray, int, int]:
+    """(each pixel's flat index in the bounding box of `pixel` (flat indices into an image
+    `width` wide), the box's height and width)."""
+    rows, cols = np.divmod(np.asarray(pixel), width)
+    top, left = rows.min(), cols.min()
+    w = int(cols.max() - left + 1)
+    return (rows - top) * w + (cols - left), int(rows.max() - top + 1), w
+
+
+def _in_box(x, index, h: int, w: int) -> np.ndarray:
+    """(h, w, C): the rows of x (K, C) at `index` of the box, 0 elsewhere."""
+    out = np.zeros((h * w, x.shape[1]))
+    out[index] = x
+    return out.reshape(h, w, x.shape[1])
 
 
 def _quantiles(x: np.ndarray, q) -> np.ndarray:
@@ -387,7 +398,7 @@ def assess_problem(scene, problem, r, n_params: int = 0) -> Assessment:
     views = scene.views
 
     def metrics(i):
-        return image_metrics(observed[i], residuals[i], pixels[i], views[i].width, views[i].height)
+        return image_metrics(observed[i], residuals[i], pixels[i], views[i].width)
 
     found = _per_view(metrics, range(len(views)), sum(len(p) for p in pixels))
     for stats, metric in zip(result.views, found):
@@ -410,24 +421,19 @@ def _per_view(fn, views, pixels: int) -> list:
         return list(pool.map(fn, views))
 
 
-def image_metrics(observed, r, pixel, width: int, height: int) -> dict:
+def image_metrics(observed, r, pixel, width: int) -> dict:
     """PSNR and SSIM of the fitted view against the observed one (linear values, data
     range 1): PSNR over the fitted pixels, SSIM over the box that holds them (the pixels
     not fitted equal in both).  Both as scikit-image's metrics compute them (a test holds
     them equal), here in NumPy: their modules import scipy (0.3-0.7 s, a tenth of a fit)."""
     if len(pixel) == 0 or not np.all(np.isfinite(r)):
         return {"psnr": None, "ssim": None}
-    fitted = observed + r
     mse = float(np.mean(np.square(r, dtype=np.float64)))
     psnr = float("inf") if mse == 0 else 10 * math.log10(1.0 / mse)
-    rows, cols = np.divmod(pixel, width)
-    box = np.s_[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
-    a, b = np.zeros((height, width, 3)), np.zeros((height, width, 3))
-    a.reshape(-1, 3)[pixel], b.reshape(-1, 3)[pixel] = observed, fitted
-    a, b = a[box], b[box]
-    if min(a.shape[:2]) < SSIM_WINDOW:
+    box = _box(pixel, width)
+    if min(box[1:]) < SSIM_WINDOW:
         return {"psnr": psnr, "ssim": None}
-    return {"psnr": psnr, "ssim": ssim(a, b)}
+    return {"psnr": psnr, "ssim": ssim(_in_box(observed, *box), _in_box(observed + r, *box))}
 
 
 SSIM_WINDOW = 7

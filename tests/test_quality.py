@@ -13,6 +13,7 @@ import invlight
 from fitters._problem import clips_at_one
 from fitters._quality import (
     ABSOLUTE_FLOOR,
+    _local_sigma,
     _quantiles,
     assess,
     assess_fit,
@@ -176,6 +177,27 @@ def test_censored_zeros_do_not_shrink_the_noise_estimate():
     assert a.views[0]["local_sigma"] == pytest.approx(0.01, rel=0.15)
 
 
+def test_local_sigma_pairs_covered_neighbours_only():
+    """The differences are those of covered pixels whose right-hand or lower neighbour is
+    covered too (never across a row's end) and both non-zero: a pair-by-pair reference."""
+    rng = np.random.default_rng(5)
+    width, height = 23, 17
+    pixel = np.sort(rng.choice(width * height, 250, replace=False))
+    r = rng.normal(0, 0.01, (250, 3))
+    r[rng.random((250, 3)) < 0.1] = 0.0  # censored channels
+    at = {int(p): k for k, p in enumerate(pixel)}
+    d2 = []
+    for k, p in enumerate(pixel):
+        for q in ([p + 1] if (p + 1) % width else []) + [p + width]:
+            if int(q) in at:
+                a, b = r[k], r[at[int(q)]]
+                d2 += [(x - y) ** 2 for x, y in zip(a, b) if x != 0 and y != 0]
+    d2 = np.array(d2)
+    kept = d2[d2 <= np.quantile(d2, 0.95)]
+    want = np.sqrt(np.mean(kept) / (2 * 0.7589))
+    assert _local_sigma(r, pixel, width) == pytest.approx(want, rel=1e-12)
+
+
 def test_image_metrics_are_scikit_images():
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
@@ -184,7 +206,7 @@ def test_image_metrics_are_scikit_images():
     pixel = np.sort(rng.choice(width * height, 150, replace=False))
     observed = rng.random((150, 3))
     r = rng.normal(0, 0.02, (150, 3))
-    got = image_metrics(observed, r, pixel, width, height)
+    got = image_metrics(observed, r, pixel, width)
     assert got["psnr"] == pytest.approx(
         peak_signal_noise_ratio(observed, observed + r, data_range=1.0), rel=1e-12
     )
@@ -194,7 +216,7 @@ def test_image_metrics_are_scikit_images():
     box = np.s_[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
     ssim = structural_similarity(a[box], b[box], data_range=1.0, channel_axis=2)
     assert got["ssim"] == pytest.approx(ssim, rel=1e-12)
-    assert image_metrics(observed, 0 * r, pixel, width, height)["psnr"] == float("inf")
+    assert image_metrics(observed, 0 * r, pixel, width)["psnr"] == float("inf")
 
 
 @pytest.mark.parametrize("shape", [(7, 7, 3), (9, 31, 3), (64, 48, 1), (150, 97, 3)])
