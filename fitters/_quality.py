@@ -344,11 +344,17 @@ def assess(
 
     warnings, reasons = [], []
     if outliers:
-        listed = ", ".join(f"{views[i]['name']} (rms {views[i]['rmse']:.3g})" for i in outliers)
-        others = float(np.median([v["rmse"] for i, v in enumerate(views) if i not in outliers]))
+        # The test is on rms / noise, and so is the sentence: a view of low noise can be an
+        # outlier at an rms below the others'.
+        listed = ", ".join(
+            f"{views[i]['name']} (rms {views[i]['rmse']:.3g}, {views[i]['ratio']:.3g}x its noise)"
+            for i in outliers
+        )
+        others = float(np.median([v["ratio"] for i, v in enumerate(views) if i not in outliers]))
         text = (
             f"{listed} fit{'s' if len(outliers) == 1 else ''} far worse than the other views "
-            f"(median rms {others:.3g}): a bad image (a blank or wrong file) or a wrong camera? "
+            f"(their median: {others:.3g}x their noise): a bad image (a blank or wrong file) or "
+            "a wrong camera? "
             f"Refit with --loss huber to discount {'it' if len(outliers) == 1 else 'them'}, or "
             f"leave {'it' if len(outliers) == 1 else 'them'} out with "
             f"--drop-views {','.join(str(i) for i in outliers)}"

@@ -159,6 +159,9 @@ def test_an_outlier_view_is_named_with_what_to_do():
     (warning,) = [w for w in a.warnings if "far worse" in w]
     assert "views[2] (images/002.png)" in warning
     assert "--loss huber" in warning and "--drop-views 2" in warning
+    ratios = [v["ratio"] for v in a.views]
+    assert f"{ratios[2]:.3g}x its noise" in warning
+    assert f"their median: {np.median(ratios[:2] + ratios[3:]):.3g}x their noise" in warning
 
 
 def test_without_pixel_positions_the_mad_stands_in():
