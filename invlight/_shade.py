@@ -398,33 +398,43 @@ def light_geometry(P, n, eye, light, model: LightModel) -> dict:
     `geometry`); every field, whatever the material: a colour a fit frees may be zero at
     its start."""
     f64 = lambda v: np.asarray(v, np.float64)  # noqa: E731
-    P, n = np.stack([f64(x) for x in P]), np.stack([f64(x) for x in n])  # (3, N)
+    # Component by component, as the shading computes it (no (3, N) stacks: 2x faster),
+    # and in its order of operations: the same values to the last bit as (3, N) sums.
+    P, n = [f64(x) for x in P], [f64(x) for x in n]
     if eye is not None:
-        E = np.stack([f64(x) for x in eye])
+        E = [f64(x) for x in eye]
     elif model.local_viewer:
-        E = _unit_np(-P)[0]
+        E = _unit_np([-x for x in P])[0]
     else:
-        E = np.array([0.0, 0.0, 1.0])[:, None]
+        E = [0.0, 0.0, 1.0]
     position = f64(light.position)
     if position[3] == 0:
-        VP, d = _normalize_np(position[:3])[:, None], None
+        VP, d = list(_normalize_np(position[:3])), None
     else:
-        VP, d = _unit_np(position[:3, None] * (1 / position[3]) - P)
+        inv_w = 1 / position[3]
+        VP, d = _unit_np([position[i] * inv_w - P[i] for i in range(3)])
+    s = _normalize_np(f64(light.spot_direction))
+    H = _unit_np([VP[i] + E[i] for i in range(3)])[0]
     out = {} if d is None else {"d": d}
-    out["cos_spot"] = -np.sum(VP * _normalize_np(f64(light.spot_direction))[:, None], axis=0)
-    out["n_dot_vp"] = np.sum(n * VP, axis=0)
-    out["n_dot_h"] = np.maximum(np.sum(n * _unit_np(VP + E)[0], axis=0), 0)
-    size = P.shape[1]
+    out["cos_spot"] = -_dot(VP, s)
+    out["n_dot_vp"] = _dot(n, VP)
+    out["n_dot_h"] = np.maximum(_dot(n, H), 0)
+    size = P[0].shape[0]
     return {k: np.ascontiguousarray(np.broadcast_to(v, (size,))) for k, v in out.items()}
 
 
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def _unit_np(v):
-    """(v / |v|, |v|) of vectors v (3, N) in NumPy: `_normalize` (the zero vector and
-    those below the smallest normal float map to 0)."""
-    length = np.sqrt(np.sum(v * v, axis=0))
-    nonzero = np.max(np.abs(v), axis=0) > np.finfo(np.float64).tiny
+    """(v / |v|, |v|) of vectors v (three (N,) arrays or scalars) in NumPy: `_normalize`
+    (the zero vector and those below the smallest normal float map to 0)."""
+    length = np.sqrt(_dot(v, v))
+    largest = np.maximum(np.maximum(np.abs(v[0]), np.abs(v[1])), np.abs(v[2]))
+    nonzero = largest > np.finfo(np.float64).tiny
     safe = np.where(nonzero, length, 1)
-    return np.where(nonzero, v / safe, 0), np.where(nonzero, length, 0)
+    return [np.where(nonzero, x / safe, 0) for x in v], np.where(nonzero, length, 0)
 
 
 BLOCK = 2048  # points per block of the blocked evaluation (see `shade_soa`)
