@@ -9,6 +9,8 @@ contributing pred - obs only when the prediction is darker, nothing when brighte
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -404,6 +406,12 @@ class Residuals(Record):
         lights, a measured material) share their programs.  Zero ones stay constants, and
         so does everything else the shading specialises on (GL's attenuation (1, 0, 0),
         directional lights, cutoff 180): the program's structure."""
+        return self._fixed_colours
+
+    # Found once per residual (its scene and parameters are fixed): every call of a
+    # compiled program asks for them, 0.13 ms each, a quarter of a kept result's return.
+    @functools.cached_property
+    def _fixed_colours(self) -> tuple[Parameter, ...]:
         free = {p.group for p in self.params}
         colours = (Parameter.named(g) for g in all_groups(self.scene))
         return tuple(
@@ -416,6 +424,10 @@ class Residuals(Record):
 
     def colour_values(self) -> tuple[np.ndarray, ...]:
         """The scene's values of `fixed_colours`, float64."""
+        return self._colour_values
+
+    @functools.cached_property
+    def _colour_values(self) -> tuple[np.ndarray, ...]:
         return tuple(group_value(self.scene, p.group) for p in self.fixed_colours())
 
     def with_colours(self, colours) -> Residuals:
@@ -463,12 +475,15 @@ class Residuals(Record):
     def block_index(self, problem: Problem) -> list[np.ndarray]:
         """The parameters (indices) of each of `gauss_newton_blocks`' blocks, per chunk
         per channel c those whose tangents reach c (a colour reaches only its own)."""
+        return self._channel_index * len(problem.frames.chunks)
+
+    @functools.cached_property
+    def _channel_index(self) -> list[np.ndarray]:
         blocks = jacobian_blocks(self.params)
-        index = [
+        return [
             np.array([b[j] for b, channels in blocks for j in _reaching(channels, c)], np.intp)
             for c in range(3)
         ]
-        return index * len(problem.frames.chunks)
 
     def gauss_newton_blocks(self, values, problem: Problem, spot_smoothing=None):
         """(the blocks of JᵀJ, those of Jᵀr, r): per chunk per channel, the products of the
