@@ -423,10 +423,6 @@ def light_geometry(P, n, eye, light, model: LightModel) -> dict:
     return {k: np.ascontiguousarray(np.broadcast_to(v, (size,))) for k, v in out.items()}
 
 
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
 def _unit_np(v):
     """(v / |v|, |v|) of vectors v (three (N,) arrays or scalars) in NumPy: `_normalize`
     (the zero vector and those below the smallest normal float map to 0)."""
