@@ -1,11 +1,11 @@
 """How fast could a fragment-mode evaluation of the products be?  A measurement (issue #11).
 
 The fit's products (`Residuals.gauss_newton_blocks`) take the nonlinear tangents by
-linearising the shading a block of points at a time, in loops (`fitters._problem`'s
-`_rest_tangents`, `_row_tangents`).  For the bench's scene (one positional spotlight,
-local viewer, unclamped, linear loss, the cutoff held) this script writes the same
-products by hand: the light's geometry at the pixels computed once (as
-`invlight.with_light_geometry` does), then per channel the residual and the eight
+linearising the shading and applying the linear map to one unit tangent at a time, in a
+loop (`fitters._problem`'s `_rest_tangents`, `_row_tangents`).  For the bench's scene
+(one positional spotlight, local viewer, unclamped, linear loss, the cutoff held) this
+script writes the same products by hand: from the light's geometry at the pixels that
+the problem holds (`invlight.with_light_geometry`), then per channel the residual and the eight
 columns that reach it (three colours, shininess, k0, k1, k2, the spot exponent) in
 closed form, and one Gram of them.  It checks the two agree and times them alternately.
 
@@ -31,24 +31,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench.cases import Cases  # noqa: E402
 
 
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
 def geometry(scene, chunk):
-    """The spotlight's geometry at the chunk's points (world space), float64: d, the
-    cone's indicator, log(-VP . s), max(n . VP, 0), (n . VP > 0) & (n . h > 0), log(n . h)."""
-    P, n, E = (
-        np.stack([np.asarray(x) for x in v], 1) for v in (chunk.positions, chunk.normals, chunk.eye)
-    )
-    light = scene.lights[0]
-    L = np.asarray(light.position[:3]) - P
-    d = np.linalg.norm(L, axis=1)
-    VP = L / d[:, None]
-    cos_spot = -(VP @ _unit(np.asarray(light.spot_direction, float)))
-    inside = (cos_spot >= np.cos(np.deg2rad(float(light.spot_cutoff)))) & (cos_spot > 0)
-    n_dot_vp = np.sum(n * VP, 1)
-    n_dot_h = np.maximum(np.sum(n * _unit(VP + E), 1), 0)
+    """The spotlight's geometry at the chunk's points, float64, from the one the fit's
+    problem holds (`invlight.with_light_geometry`): d, the cone's indicator,
+    log(-VP . s), max(n . VP, 0), (n . VP > 0) & (n . h > 0), log(n . h)."""
+    g = {k: np.asarray(x) for k, x in chunk.geometry[0].arrays.items()}
+    d, cos_spot, n_dot_vp, n_dot_h = g["d"], g["cos_spot"], g["n_dot_vp"], g["n_dot_h"]
+    inside = (cos_spot >= np.cos(np.deg2rad(float(scene.lights[0].spot_cutoff)))) & (cos_spot > 0)
     lit = (n_dot_vp > 0) & (n_dot_h > 0)
     return [
         jnp.asarray(x)
